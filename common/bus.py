@@ -1,0 +1,41 @@
+"""Zenoh sessions: config builder (peer / client / router, explicit endpoints, no multicast)."""
+from __future__ import annotations
+
+import json
+import logging
+
+import zenoh
+
+from common.config import ZenohSettings
+
+log = logging.getLogger("tta.bus")
+
+
+def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
+    """A Zenoh config with explicit endpoints and multicast scouting off.
+
+    Gossip scouting stays on for peers and routers: measured on zenoh 1.10.2, two peers connected
+    to one router with gossip off on either side exchange nothing (the router does not broker
+    peer-to-peer traffic); with gossip on they learn of each other through the router (no
+    multicast involved). Clients always go through their router.
+    """
+    cfg = zenoh.Config.from_file(settings.config_file) if settings.config_file else zenoh.Config()
+    cfg.insert_json5("mode", json.dumps(settings.mode))
+    if settings.connect:
+        cfg.insert_json5("connect/endpoints", json.dumps(settings.connect))
+    if settings.listen:
+        cfg.insert_json5("listen/endpoints", json.dumps(settings.listen))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("scouting/gossip/enabled", "false" if settings.mode == "client" else "true")
+    return cfg
+
+
+def open_session(settings: ZenohSettings) -> zenoh.Session:
+    """Open a session; the caller must ``close()`` it (a process with an open session never exits)."""
+    try:
+        zenoh.init_log_from_env_or("error")
+    except Exception:  # already initialised in this process
+        pass
+    log.info("zenoh_open mode=%s connect=%s listen=%s", settings.mode, ",".join(settings.connect) or "-",
+             ",".join(settings.listen) or "-")
+    return zenoh.open(zenoh_config(settings))

@@ -1,0 +1,55 @@
+"""Table of live services (liveliness tokens) and their counters (status queryables)."""
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for replies")
+
+
+def query_status(session, keys, timeout: float = 2.0) -> tuple[list[str], dict[str, dict]]:
+    """(live service names, service -> status dict) for one robot."""
+    live = set()
+    for reply in session.liveliness().get(keys.health("*"), timeout=timeout):
+        if reply.ok is not None:
+            live.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+    status = {}
+    for reply in session.get(keys.status("*"), timeout=timeout):
+        if reply.ok is not None:
+            try:
+                d = json.loads(reply.ok.payload.to_bytes())
+                status[d["service"]] = d
+            except (ValueError, KeyError):
+                pass
+    return sorted(live | set(status)), status
+
+
+COLUMNS = ("received", "processed", "rejected", "dropped", "skipped", "published", "errors", "latency_ms_p95")
+
+
+def main(args: argparse.Namespace) -> int:
+    from common.bus import open_session
+    from common.cli import config_from_args
+    from common.keys import Keys
+
+    cfg = config_from_args(args)
+    session = open_session(cfg.zenoh)
+    try:
+        names, status = query_status(session, Keys(cfg.robot), args.timeout)
+    finally:
+        session.close()
+    if args.json:
+        print(json.dumps({"live": names, "status": status}, indent=2))
+        return 0
+    if not names:
+        print(f"no live tta services for robot {cfg.robot}")
+        return 1
+    header = f"{'service':<20}" + "".join(f"{c:>15}" for c in COLUMNS)
+    print(header)
+    for n in names:
+        d = status.get(n, {})
+        print(f"{n:<20}" + "".join(f"{d.get(c, '-')!s:>15}" for c in COLUMNS))
+    return 0

@@ -1,0 +1,108 @@
+"""tta's one validated configuration: TOML file + ``TTA_*`` environment overrides (DESIGN §4).
+
+Holds the Zenoh endpoints and mode, the robot profile, the class table (name, mass density,
+macro-class), the camera profile path and per-service options.
+"""
+from __future__ import annotations
+
+import os
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from common.frames import RobotProfile
+from common.keys import DEFAULT_ROBOT, check_robot
+
+#: the embedded default: every process connects to one local endpoint
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+PLANTS, NOT_PLANTS = "Plants", "NotPlants"
+
+
+class ZenohSettings(BaseModel):
+    """How a process joins Zenoh: mode and explicit endpoints (multicast scouting is always off)."""
+
+    model_config = ConfigDict(extra="forbid")
+    mode: Literal["peer", "client", "router"] = "peer"
+    connect: list[str] = Field(default_factory=lambda: [DEFAULT_ENDPOINT])
+    listen: list[str] = Field(default_factory=list)
+    config_file: str | None = None  # a full Zenoh JSON5 config (TLS, ACL) applied first
+
+
+class ClassSpec(BaseModel):
+    """One semantic class: name, mass density d_m (kg/m², DESIGN §1.4), macro-class."""
+
+    model_config = ConfigDict(extra="forbid")
+    name: str
+    density_kg_m2: float = Field(ge=0)
+    macro: Literal["Plants", "NotPlants"]
+
+
+#: the paper's seven classes and densities (Plants 20 kg/m², ¬Plants 2400 kg/m²)
+PAPER_CLASSES: tuple[ClassSpec, ...] = (
+    ClassSpec(name="Grass", density_kg_m2=20.0, macro=PLANTS),
+    ClassSpec(name="Vegetation", density_kg_m2=20.0, macro=PLANTS),
+    ClassSpec(name="Track", density_kg_m2=2400.0, macro=NOT_PLANTS),
+    ClassSpec(name="Building", density_kg_m2=2400.0, macro=NOT_PLANTS),
+    ClassSpec(name="Pedestrian", density_kg_m2=2400.0, macro=NOT_PLANTS),
+    ClassSpec(name="Obstacle", density_kg_m2=2400.0, macro=NOT_PLANTS),
+    ClassSpec(name="Other", density_kg_m2=2400.0, macro=NOT_PLANTS),
+)
+CLASS_NAMES: tuple[str, ...] = tuple(c.name for c in PAPER_CLASSES)
+
+
+class TtaConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    robot: str = DEFAULT_ROBOT
+    zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
+    robot_profile: RobotProfile = Field(default_factory=RobotProfile)
+    classes: list[ClassSpec] = Field(default_factory=lambda: list(PAPER_CLASSES))
+    camera_profile: str | None = None
+    services: dict[str, dict[str, Any]] = Field(default_factory=dict)
+
+    @field_validator("robot")
+    @classmethod
+    def _robot(cls, v: str) -> str:
+        return check_robot(v)
+
+    def service_options(self, name: str) -> dict[str, Any]:
+        return dict(self.services.get(name, {}))
+
+
+def _split(v: str) -> list[str]:
+    return [s.strip() for s in v.split(",") if s.strip()]
+
+
+def load_config(path: str | os.PathLike | None = None, env: dict[str, str] | None = None,
+                **overrides: Any) -> TtaConfig:
+    """Config from ``path`` (or ``$TTA_CONFIG``), then ``TTA_ROBOT``, ``TTA_MODE``, ``TTA_CONNECT``,
+    ``TTA_LISTEN``, ``TTA_ZENOH_CONFIG`` from ``env``, then explicit ``overrides`` (CLI flags)."""
+    env = os.environ if env is None else env
+    path = path or env.get("TTA_CONFIG")
+    data: dict[str, Any] = {}
+    if path:
+        p = Path(path)
+        if not p.is_file():
+            raise FileNotFoundError(f"config file {p} does not exist")
+        data = tomllib.loads(p.read_text())
+    z = data.setdefault("zenoh", {})
+    if "TTA_ROBOT" in env:
+        data["robot"] = env["TTA_ROBOT"]
+    if "TTA_MODE" in env:
+        z["mode"] = env["TTA_MODE"]
+    if "TTA_CONNECT" in env:
+        z["connect"] = _split(env["TTA_CONNECT"])
+    if "TTA_LISTEN" in env:
+        z["listen"] = _split(env["TTA_LISTEN"])
+    if "TTA_ZENOH_CONFIG" in env:
+        z["config_file"] = env["TTA_ZENOH_CONFIG"]
+    for k, v in overrides.items():
+        if v is None:
+            continue
+        if k in ("mode", "connect", "listen", "config_file"):
+            z[k] = v
+        else:
+            data[k] = v
+    return TtaConfig.model_validate(data)

@@ -1,0 +1,360 @@
+"""Every frame tta's processes exchange: one pydantic model per schema, one schema id per model.
+
+Conventions (DESIGN §3): positions in metres, densities in kg/m², times in ns (``stamp_ns`` is
+sensor time), transforms are 4×4 float64 ``T_<to>_<from>``. Every frame carries its schema id,
+robot, seq, stamp_ns and frame_id. Changing a model's fields means bumping its schema version.
+
+Array fields use named dimensions (``"N"``): all fields of one frame that name the same dimension
+must agree (``LidarScan.intensity`` has as many values as ``points`` has rows).
+"""
+from __future__ import annotations
+
+import types
+import typing
+from typing import Any, ClassVar, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic_core import PydanticCustomError
+
+from common.arrays import ArraySpec, array
+
+#: schema id -> model, filled as models are defined
+SCHEMAS: dict[str, type[Frame]] = {}
+
+FrameId = Literal["lidar", "camera", "world", "robot"]
+
+
+class Frame(BaseModel):
+    """Header shared by every frame."""
+
+    model_config = ConfigDict(arbitrary_types_allowed=True, extra="forbid", frozen=False, validate_assignment=False)
+    schema_id: ClassVar[str]
+
+    robot: str = Field(min_length=1, max_length=64)
+    seq: int = Field(ge=0)
+    stamp_ns: int = Field(ge=0)
+    frame_id: FrameId
+
+    def __init_subclass__(cls, **kw: Any) -> None:
+        super().__init_subclass__(**kw)
+        sid = cls.__dict__.get("schema_id")
+        if sid:
+            if sid in SCHEMAS:
+                raise TypeError(f"schema id {sid} defined twice")
+            SCHEMAS[sid] = cls
+
+    @classmethod
+    def array_specs(cls) -> dict[str, ArraySpec]:
+        """Field name -> ArraySpec for the array fields (optional ones included)."""
+        out = {}
+        for name, info in cls.model_fields.items():
+            for m in info.metadata:
+                if isinstance(m, ArraySpec):
+                    out[name] = m
+            ann = info.annotation
+            if typing.get_origin(ann) not in (typing.Union, types.UnionType):
+                continue
+            for arg in typing.get_args(ann):  # Optional[array(...)]
+                for m in getattr(arg, "__metadata__", ()):
+                    if isinstance(m, ArraySpec):
+                        out[name] = m
+        return out
+
+    @model_validator(mode="after")
+    def _named_dims_agree(self) -> Frame:
+        seen: dict[str, tuple[str, int]] = {}
+        for name, spec in type(self).array_specs().items():
+            arr = getattr(self, name)
+            if arr is None:
+                continue
+            for d, n in zip(spec.shape, arr.shape, strict=False):
+                if isinstance(d, str):
+                    if d in seen and seen[d][1] != n:
+                        raise PydanticCustomError(
+                            "dims", "{field} has {d}={n} but {other} has {d}={m}", {"field": name, "d": d, "n": n, "m": seen[d][1], "other": seen[d][0]}
+                        )
+                    seen.setdefault(d, (name, n))
+        return self
+
+
+def _check_transform(T: np.ndarray, name: str) -> None:
+    if not np.allclose(T[3], (0, 0, 0, 1), atol=1e-9):
+        raise PydanticCustomError("transform", "{name}: last row must be 0 0 0 1", {"name": name})
+    R = T[:3, :3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
+        raise PydanticCustomError("transform", "{name}: rotation block is not a rotation", {"name": name})
+
+
+Transform = array("float64", (4, 4), finite=True)
+
+
+# --- sensors --------------------------------------------------------------------------------------
+
+
+class LidarScan(Frame):
+    """One LiDAR sweep in the sensor frame (``frame_id='lidar'``), metres.
+
+    ``point_time_s`` is each point's time after ``stamp_ns`` (sweep start), seconds, for deskewing.
+    """
+
+    schema_id: ClassVar[str] = "tta.LidarScan/1"
+    points: array("float32", ("N", 3), finite=True)
+    intensity: array("float32", ("N",), finite=True)
+    point_time_s: array("float32", ("N",), finite=True)
+    ring: array("uint16", ("N",))
+    sensor: str = "lidar"
+
+
+class CameraRaw(Frame):
+    """A raw snapshot-mosaic frame (CMS-V-like, 3×3 filter mosaic), digital numbers."""
+
+    schema_id: ClassVar[str] = "tta.CameraRaw/1"
+    mosaic: array("uint16", ("H", "W"))
+    exposure_s: float = Field(gt=0)
+    gain: float = Field(gt=0)
+    bit_depth: int = Field(ge=8, le=16)
+    camera: str = "cms"
+
+    @model_validator(mode="after")
+    def _within_bit_depth(self) -> CameraRaw:
+        if self.mosaic.size and int(self.mosaic.max()) >= (1 << self.bit_depth):
+            raise PydanticCustomError(
+                "bit_depth", "mosaic holds {v} which does not fit bit_depth {b}", {"v": int(self.mosaic.max()), "b": self.bit_depth}
+            )
+        return self
+
+
+class RgbImage(Frame):
+    """An RGB image (e.g. a RealSense D415) with its calibration; uint8 H×W×3, RGB order."""
+
+    schema_id: ClassVar[str] = "tta.RgbImage/1"
+    image: array("uint8", ("H", "W", 3))
+    K: array("float64", (3, 3), finite=True)
+    distortion: array("float64", (None,), finite=True)
+    T_cam_lidar: Transform
+    camera: str = "rgb"
+
+
+class SpectralCube(Frame):
+    """Calibrated reflectance cube (h×w×B, 0..1) on the undistorted image grid of the camera.
+
+    ``K`` is the intrinsic matrix of the cube grid (pixels), ``distortion`` what is left (zeros once
+    undistorted), ``T_cam_lidar`` the LiDAR→camera extrinsics. ``valid`` marks pixels with a usable
+    spectrum (not saturated, not dark).
+    """
+
+    schema_id: ClassVar[str] = "tta.SpectralCube/1"
+    reflectance: array("float32", ("h", "w", "B"))
+    wavelengths_nm: array("float32", ("B",), finite=True)
+    fwhm_nm: array("float32", ("B",), finite=True)
+    valid: array("bool", ("h", "w"))
+    K: array("float64", (3, 3), finite=True)
+    distortion: array("float64", (None,), finite=True)
+    T_cam_lidar: Transform
+    camera: str = "cms"
+    raw_seq: int = -1
+
+
+# --- odometry -------------------------------------------------------------------------------------
+
+
+class Pose(Frame):
+    """Pose of the LiDAR in the world (``frame_id='world'``): ``T_world_lidar``.
+
+    ``degenerate`` is set when the registration was poorly constrained (open field);
+    ``condition`` is the conditioning figure behind that decision (larger = worse).
+    """
+
+    schema_id: ClassVar[str] = "tta.Pose/1"
+    T_world_lidar: Transform
+    degenerate: bool = False
+    condition: float = 0.0
+    status: str = "ok"
+
+    @model_validator(mode="after")
+    def _rigid(self) -> Pose:
+        _check_transform(self.T_world_lidar, "T_world_lidar")
+        return self
+
+
+class DeskewedScan(Frame):
+    """A scan after odometry: deskewed points in the LiDAR frame at ``stamp_ns`` plus its pose."""
+
+    schema_id: ClassVar[str] = "tta.DeskewedScan/1"
+    points: array("float32", ("N", 3), finite=True)
+    intensity: array("float32", ("N",), finite=True)
+    T_world_lidar: Transform
+    degenerate: bool = False
+    scan_seq: int = -1
+
+    @model_validator(mode="after")
+    def _rigid(self) -> DeskewedScan:
+        _check_transform(self.T_world_lidar, "T_world_lidar")
+        return self
+
+
+# --- fusion ---------------------------------------------------------------------------------------
+
+
+class DensityCloud(Frame):
+    """Points with expected mass density (DESIGN Eq. 4), class probabilities and the index.
+
+    ``points`` are in ``frame_id`` (``lidar`` or ``world``); ``T_world_lidar`` places them.
+    ``density_kg_m2`` is E[d_m]; ``class_prob`` is p(c|s) per class in ``class_names``;
+    ``index`` is the vegetation index/metric value (NaN where no spectrum); ``in_fov`` marks
+    points that got a spectrum (in front of the camera, inside the image, not occluded).
+    """
+
+    schema_id: ClassVar[str] = "tta.DensityCloud/1"
+    points: array("float32", ("N", 3), finite=True)
+    density_kg_m2: array("float32", ("N",), finite=True)
+    class_prob: array("float32", ("N", "C"), finite=True)
+    class_names: list[str]
+    index: array("float32", ("N",))
+    in_fov: array("bool", ("N",))
+    T_world_lidar: Transform
+    metric: str = "ndvi"
+    scan_seq: int = -1
+
+    @model_validator(mode="after")
+    def _classes(self) -> DensityCloud:
+        if len(self.class_names) != self.class_prob.shape[1]:
+            raise PydanticCustomError("dims", "class_names has {a} names for {b} probability columns",
+                                      {"a": len(self.class_names), "b": self.class_prob.shape[1]})
+        if self.frame_id not in ("lidar", "world"):
+            raise PydanticCustomError("frame", "points must be in the lidar or world frame, not {f}", {"f": self.frame_id})
+        _check_transform(self.T_world_lidar, "T_world_lidar")
+        return self
+
+
+# --- map ------------------------------------------------------------------------------------------
+
+
+class MapUpdate(Frame):
+    """Voxels changed since the last update (``full`` = the whole map), world frame.
+
+    Voxel ``ijk`` covers ``[ijk*voxel_size_m, (ijk+1)*voxel_size_m)`` in world metres.
+    """
+
+    schema_id: ClassVar[str] = "tta.MapUpdate/1"
+    voxel_size_m: float = Field(gt=0)
+    ijk: array("int32", ("M", 3))
+    hits: array("uint32", ("M",))
+    density_max_kg_m2: array("float32", ("M",), finite=True)
+    density_mean_kg_m2: array("float32", ("M",), finite=True)
+    p_plants: array("float32", ("M",), finite=True)
+    class_id: array("uint8", ("M",))
+    last_seen_ns: array("int64", ("M",))
+    evicted_ijk: array("int32", (None, 3))
+    class_names: list[str] = []
+    T_world_lidar: Transform | None = None
+    full: bool = False
+
+
+# --- grid -----------------------------------------------------------------------------------------
+
+GridLayer = array("float32", ("rows", "cols"))
+
+
+class Grid(Frame):
+    """A robot-centred multi-layer grid (grid_map style): named float32 layers, one geometry.
+
+    Cell (r, c) covers world x in ``origin_xy[0] + c*resolution_m`` … +resolution_m and y in
+    ``origin_xy[1] + r*resolution_m`` … (row = y, col = x). Layers such as ``density_kg_m2``,
+    ``known``, ``ground_z``, ``max_height``, ``p_plants``, ``class``.
+    """
+
+    schema_id: ClassVar[str] = "tta.Grid/1"
+    origin_xy: array("float64", (2,), finite=True)
+    resolution_m: float = Field(gt=0)
+    layers: dict[str, GridLayer]
+    robot_xy_yaw: array("float64", (3,), finite=True)
+
+    @model_validator(mode="after")
+    def _one_geometry(self) -> Grid:
+        shapes = {k: v.shape for k, v in self.layers.items()}
+        if len(set(shapes.values())) > 1:
+            raise PydanticCustomError("dims", "layers differ in shape: {s}", {"s": str(shapes)})
+        return self
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return next(iter(self.layers.values())).shape if self.layers else (0, 0)
+
+
+# --- paths ----------------------------------------------------------------------------------------
+
+
+class RobotProfile(BaseModel):
+    """The robot as the path scorer sees it: mass (kg), rectangular footprint and height (m)."""
+
+    model_config = ConfigDict(extra="forbid")
+    mass_kg: float = Field(default=250.0, gt=0)
+    width_m: float = Field(default=0.8, gt=0)
+    length_m: float = Field(default=1.2, gt=0)
+    height_m: float = Field(default=1.0, gt=0)
+    max_speed_m_s: float = Field(default=1.5, gt=0)
+
+
+class PathCandidates(Frame):
+    """K candidate paths of P poses each, world frame: (x, y) or (x, y, yaw) in metres/radians.
+
+    ``n_poses`` gives each path's used length (≤ P) when paths differ in length.
+    """
+
+    schema_id: ClassVar[str] = "tta.PathCandidates/1"
+    paths: array("float64", ("K", "P", None), finite=True, last_dims=(2, 3))
+    n_poses: array("int32", ("K",)) | None = None
+    robot_profile: RobotProfile = RobotProfile()
+
+
+class PathScores(Frame):
+    """Velocity ratio alpha = exp(−(1/m_R) Σ d_m a_c) per candidate (DESIGN §1.7) and the choice."""
+
+    schema_id: ClassVar[str] = "tta.PathScores/1"
+    alpha: array("float64", ("K",), finite=True)
+    swept_mass_kg: array("float64", ("K",), finite=True)
+    length_m: array("float64", ("K",), finite=True)
+    chosen: int = Field(ge=-1)
+    paths: array("float64", ("K", "P", None), finite=True, last_dims=(2, 3)) | None = None
+    candidates_seq: int = -1
+    grid_seq: int = -1
+
+
+# --- ground truth (scenario) ---------------------------------------------------------------------
+
+
+class PointLabels(Frame):
+    """Ground-truth class of every point of the scan ``scan_seq`` (index into ``class_names``)."""
+
+    schema_id: ClassVar[str] = "tta.PointLabels/1"
+    labels: array("uint8", ("N",))
+    class_names: list[str]
+    scan_seq: int = Field(ge=0)
+
+
+class SceneDescription(Frame):
+    """The scenario's description as JSON text (objects, classes, materials, sensor profiles)."""
+
+    schema_id: ClassVar[str] = "tta.SceneDescription/1"
+    json_text: str
+
+
+# --- service status -------------------------------------------------------------------------------
+
+
+class Status(Frame):
+    """Counters of one service, as its ``status/<service>`` queryable answers them (JSON)."""
+
+    schema_id: ClassVar[str] = "tta.Status/1"
+    service: str
+    received: int = 0
+    processed: int = 0
+    rejected: int = 0
+    dropped: int = 0
+    published: int = 0
+    latency_ms_last: float = 0.0
+    latency_ms_p95: float = 0.0
+    uptime_s: float = 0.0
+    extra: dict[str, Any] = {}

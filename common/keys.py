@@ -1,0 +1,78 @@
+"""Every Zenoh key expression of tta, in one place (DESIGN §2). All start with ``tta/<robot>/``."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+PREFIX = "tta"
+DEFAULT_ROBOT = "r1"
+
+#: topic name -> path below tta/<robot>/ (data streams)
+TOPICS: dict[str, str] = {
+    "lidar_scan": "lidar/scan",
+    "camera_raw": "camera/raw",
+    "camera_rgb": "camera/rgb",
+    "camera_cube": "camera/cube",
+    "odom_pose": "odom/pose",
+    "odom_scan": "odom/scan",
+    "fusion_cloud": "fusion/cloud",
+    "map_update": "map/update",
+    "grid": "grid",
+    "paths_candidates": "paths/candidates",
+    "paths_scores": "paths/scores",
+    # ground truth written by the scenario generator
+    "truth_pose": "truth/pose",
+    "truth_labels": "truth/labels",
+    "truth_grid": "truth/grid",
+    "truth_scene": "truth/scene",
+}
+
+#: queryable name -> path below tta/<robot>/
+QUERYABLES: dict[str, str] = {
+    "map": "map",
+    "grid": "grid",
+    "paths_score": "paths/score",
+}
+
+
+def check_robot(robot: str) -> str:
+    """A robot name is one key chunk: no '/', '*', '$', '?', '#', not empty."""
+    if not robot or any(c in robot for c in "/*$?#@ ") or len(robot) > 64:
+        raise ValueError(f"robot name {robot!r}: must be one non-empty key chunk without / * $ ? # @ or spaces")
+    return robot
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Key expressions for one robot: ``Keys('r1').topic('lidar_scan') == 'tta/r1/lidar/scan'``."""
+
+    robot: str = DEFAULT_ROBOT
+
+    def __post_init__(self) -> None:
+        check_robot(self.robot)
+
+    @property
+    def root(self) -> str:
+        return f"{PREFIX}/{self.robot}"
+
+    @property
+    def all(self) -> str:
+        return f"{self.root}/**"
+
+    def topic(self, name: str) -> str:
+        return f"{self.root}/{TOPICS[name]}"
+
+    def queryable(self, name: str) -> str:
+        return f"{self.root}/{QUERYABLES[name]}"
+
+    def health(self, service: str = "*") -> str:
+        return f"{self.root}/health/{service}"
+
+    def status(self, service: str = "*") -> str:
+        return f"{self.root}/status/{service}"
+
+    def topic_name(self, key: str) -> str | None:
+        """Inverse of :meth:`topic`: the topic name of a key of this robot, or None."""
+        for name, path in TOPICS.items():
+            if key == f"{self.root}/{path}":
+                return name
+        return None

@@ -1,0 +1,419 @@
+"""The run loop every tta process uses: subscribe → decode/validate → handle → publish.
+
+A service subclasses :class:`Service`, declares its inputs (latest-only or bounded lossless FIFO),
+outputs and queryables, and implements ``on_frame`` (and optionally ``on_tick``/``on_query``).
+:func:`run_service` wires it to Zenoh:
+
+- subscribers use a direct callback that only enqueues bytes (never an unbounded Zenoh queue);
+  ``latest`` inputs keep the newest frame (older ones counted as ``skipped``), ``fifo`` inputs keep
+  up to ``depth`` (overflow counted as ``dropped``, or back-pressure with ``overflow='block'``);
+  sequence gaps on fifo inputs also count as ``dropped``;
+- every payload is decoded with the input's schema and the robot name; a bad one is counted as
+  ``rejected`` with one WARNING line (schema, field, reason) and never reaches the handler;
+- counters, a liveliness token ``tta/<robot>/health/<name>`` and a JSON status queryable
+  ``tta/<robot>/status/<name>``;
+- SIGINT/SIGTERM stop the loop, undeclare everything and close the session.
+
+End-to-end latency travels in the Zenoh attachment (``origin_ns``, wall-clock ns when the sensor
+frame entered the pipeline) so frame bytes are never rewritten: outputs inherit the origin of the
+input being handled.
+"""
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import signal
+import struct
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+import zenoh
+
+from common.bus import open_session
+from common.codec import FrameError, decode, encode
+from common.config import TtaConfig
+from common.frames import Frame
+from common.keys import Keys
+
+_ATTACH = struct.Struct("<q")
+
+
+def pack_origin(origin_ns: int) -> bytes:
+    return _ATTACH.pack(int(origin_ns))
+
+
+def unpack_origin(attachment: Any) -> int:
+    """origin_ns from a sample attachment (0 when absent or malformed)."""
+    if attachment is None:
+        return 0
+    try:
+        b = attachment.to_bytes()
+        return _ATTACH.unpack(b[:8])[0] if len(b) >= 8 else 0
+    except Exception:
+        return 0
+
+
+class QueryError(Exception):
+    """Raised by ``on_query`` for a bad request; becomes ``reply_err`` with this message."""
+
+
+@dataclass
+class Input:
+    """One subscription. ``topic`` is a name of :data:`common.keys.TOPICS` (or set ``key``)."""
+
+    topic: str = ""
+    schema: type[Frame] | tuple[type[Frame], ...] | None = None
+    mode: Literal["latest", "fifo"] = "latest"
+    depth: int = 32
+    overflow: Literal["drop", "block"] = "drop"
+    key: str | None = None
+
+
+@dataclass
+class Output:
+    topic: str = ""
+    key: str | None = None
+    block: bool = False  # CongestionControl.BLOCK (lossless, back-pressure) instead of DROP
+    express: bool = False
+    priority: str = "DATA"
+
+
+@dataclass
+class InputCounters:
+    received: int = 0
+    rejected: int = 0
+    dropped: int = 0
+    skipped: int = 0
+    last_seq: int = -1
+
+
+@dataclass
+class Counters:
+    received: int = 0
+    processed: int = 0
+    rejected: int = 0
+    dropped: int = 0
+    skipped: int = 0
+    published: int = 0
+    errors: int = 0
+    latency_ms_last: float = 0.0
+    e2e_ms_last: float = 0.0
+    started: float = field(default_factory=time.time)
+    latencies: collections.deque = field(default_factory=lambda: collections.deque(maxlen=1000))
+    e2e: collections.deque = field(default_factory=lambda: collections.deque(maxlen=1000))
+    per_input: dict[str, InputCounters] = field(default_factory=dict)
+
+
+def _p95(values: collections.deque) -> float:
+    return float(np.percentile(np.fromiter(values, float), 95)) if values else 0.0
+
+
+class Service:
+    """Base of every tta process. Subclasses set ``name``, ``inputs``, ``outputs``, ``queryables``."""
+
+    name: str = "service"
+    inputs: dict[str, Input] = {}
+    outputs: dict[str, Output] = {}
+    queryables: dict[str, str] = {}  # name -> topic name of common.keys.QUERYABLES (or full key)
+    tick_hz: float | None = None
+
+    def __init__(self, cfg: TtaConfig, options: dict[str, Any] | None = None):
+        self.cfg = cfg
+        self.keys = Keys(cfg.robot)
+        self.options = {**cfg.service_options(self.name), **(options or {})}
+        self.log = logging.getLogger(f"tta.{self.name}")
+        self.counters = Counters()
+        self.lock = threading.RLock()  # held around on_frame/on_tick/on_query
+        self._publishers: dict[str, Any] = {}
+        self._origin_ns = 0
+
+    # --- to implement -------------------------------------------------------------------------
+    def setup(self) -> None:
+        """Called once the session is open, before any frame arrives."""
+
+    def on_frame(self, input_name: str, frame: Frame) -> None:
+        """Handle one valid frame; publish results with :meth:`publish`."""
+
+    def on_tick(self) -> None:
+        """Called at ``tick_hz`` when set."""
+
+    def on_query(self, name: str, params: dict[str, str], payload: bytes | None) -> bytes | Frame:
+        """Answer a query on queryable ``name``; raise :class:`QueryError` for a bad request."""
+        raise QueryError(f"{self.name} has no queryable {name}")
+
+    def status_extra(self) -> dict[str, Any]:
+        """Service-specific counters for the status reply."""
+        return {}
+
+    def close(self) -> None:
+        """Called on shutdown (flush files etc.)."""
+
+    # --- helpers for implementations ----------------------------------------------------------
+    def publish(self, output: str, frame: Frame | bytes, origin_ns: int | None = None) -> None:
+        payload = frame if isinstance(frame, bytes | bytearray) else encode(frame)
+        origin = self._origin_ns if origin_ns is None else origin_ns
+        self._publishers[output].put(bytes(payload), attachment=pack_origin(origin) if origin else None)
+        self.counters.published += 1
+
+    def status(self) -> dict[str, Any]:
+        c = self.counters
+        return {
+            "service": self.name, "robot": self.cfg.robot,
+            "received": c.received, "processed": c.processed, "rejected": c.rejected, "dropped": c.dropped,
+            "skipped": c.skipped, "published": c.published, "errors": c.errors,
+            "latency_ms_last": round(c.latency_ms_last, 3), "latency_ms_p95": round(_p95(c.latencies), 3),
+            "e2e_ms_last": round(c.e2e_ms_last, 3), "e2e_ms_p95": round(_p95(c.e2e), 3),
+            "uptime_s": round(time.time() - c.started, 1),
+            "inputs": {k: {"received": v.received, "rejected": v.rejected, "dropped": v.dropped, "skipped": v.skipped}
+                       for k, v in c.per_input.items()},
+            "extra": self.status_extra(),
+        }
+
+
+class _Inbox:
+    """Bytes waiting for the worker: per input a deque; one condition for all."""
+
+    def __init__(self, service: Service):
+        self.s = service
+        self.cond = threading.Condition()
+        self.queues: dict[str, collections.deque] = {n: collections.deque() for n in service.inputs}
+        self.order = list(service.inputs)
+        self.rr = 0
+        self.stopping = False
+
+    def push(self, name: str, payload: bytes, origin_ns: int) -> None:
+        spec = self.s.inputs[name]
+        ic = self.s.counters.per_input[name]
+        with self.cond:
+            q = self.queues[name]
+            ic.received += 1
+            self.s.counters.received += 1
+            if spec.mode == "latest":
+                if q:
+                    q.clear()
+                    ic.skipped += 1
+                    self.s.counters.skipped += 1
+            else:
+                while len(q) >= spec.depth and spec.overflow == "block" and not self.stopping:
+                    self.cond.wait(0.1)
+                if len(q) >= spec.depth:
+                    ic.dropped += 1
+                    self.s.counters.dropped += 1
+                    if ic.dropped == 1 or ic.dropped % 100 == 0:
+                        self.s.log.warning("dropped service=%s input=%s reason=queue_full depth=%d total=%d",
+                                           self.s.name, name, spec.depth, ic.dropped)
+                    return
+            q.append((payload, origin_ns))
+            self.cond.notify_all()
+
+    def pop(self, timeout: float) -> tuple[str, bytes, int] | None:
+        with self.cond:
+            deadline = time.monotonic() + timeout
+            while True:
+                for i in range(len(self.order)):
+                    name = self.order[(self.rr + i) % len(self.order)]
+                    q = self.queues[name]
+                    if q:
+                        self.rr = (self.rr + i + 1) % len(self.order)
+                        payload, origin = q.popleft()
+                        self.cond.notify_all()
+                        return name, payload, origin
+                left = deadline - time.monotonic()
+                if left <= 0 or self.stopping:
+                    return None
+                self.cond.wait(left)
+
+
+def _key(keys: Keys, topic: str, key: str | None, kind: str = "topic") -> str:
+    if key:
+        return key
+    if "/" in topic:
+        return topic
+    return keys.topic(topic) if kind == "topic" else keys.queryable(topic)
+
+
+def _params(query: zenoh.Query) -> dict[str, str]:
+    try:
+        return dict(query.parameters)
+    except Exception:
+        out = {}
+        for part in str(query.parameters).split(";"):
+            if part:
+                k, _, v = part.partition("=")
+                out[k] = v
+        return out
+
+
+class Runner:
+    """Runs one :class:`Service` on a Zenoh session until stopped."""
+
+    def __init__(self, service: Service, session: zenoh.Session | None = None):
+        self.s = service
+        self.session = session
+        self.own_session = session is None
+        self.stop_event = threading.Event()
+        self.inbox = _Inbox(service)
+        self._declared: list[Any] = []
+
+    def _on_sample(self, name: str):
+        def cb(sample: zenoh.Sample) -> None:
+            try:
+                self.inbox.push(name, sample.payload.to_bytes(), unpack_origin(sample.attachment))
+            except Exception as e:  # never let a callback raise into Zenoh
+                self.s.log.error("callback_failed service=%s input=%s error=%r", self.s.name, name, e)
+        return cb
+
+    def _on_query(self, name: str):
+        s = self.s
+
+        def cb(query: zenoh.Query) -> None:
+            try:
+                if name == "__status__":
+                    reply: bytes | Frame = json.dumps(s.status()).encode()
+                else:
+                    payload = query.payload.to_bytes() if query.payload is not None else None
+                    with s.lock:
+                        reply = s.on_query(name, _params(query), payload)
+                data = reply if isinstance(reply, bytes | bytearray) else encode(reply)
+                query.reply(query.key_expr, bytes(data))
+            except QueryError as e:
+                s.log.warning("query_rejected service=%s queryable=%s reason=%s", s.name, name, e)
+                query.reply_err(str(e).encode())
+            except Exception as e:
+                s.log.error("query_failed service=%s queryable=%s error=%r", s.name, name, e)
+                try:
+                    query.reply_err(f"internal error: {e!r}".encode())
+                except Exception:
+                    pass
+        return cb
+
+    def start(self) -> None:
+        s = self.s
+        if self.session is None:
+            self.session = open_session(s.cfg.zenoh)
+        z = self.session
+        for name in s.inputs:
+            s.counters.per_input[name] = InputCounters()
+        s._publishers = {}
+        for name, out in s.outputs.items():
+            s._publishers[name] = z.declare_publisher(
+                _key(s.keys, out.topic, out.key),
+                congestion_control=zenoh.CongestionControl.BLOCK if out.block else zenoh.CongestionControl.DROP,
+                priority=getattr(zenoh.Priority, out.priority), express=out.express)
+        s.setup()
+        for name, spec in s.inputs.items():
+            sub = z.declare_subscriber(_key(s.keys, spec.topic, spec.key),
+                                       zenoh.handlers.Callback(self._on_sample(name), indirect=False))
+            self._declared.append(sub)
+        for name, topic in s.queryables.items():
+            self._declared.append(z.declare_queryable(_key(s.keys, topic, None, "queryable"), self._on_query(name)))
+        self._declared.append(z.declare_queryable(s.keys.status(s.name), self._on_query("__status__")))
+        self._declared.append(z.liveliness().declare_token(s.keys.health(s.name)))
+        s.log.info("started service=%s robot=%s inputs=%s outputs=%s", s.name, s.cfg.robot,
+                   ",".join(s.inputs) or "-", ",".join(s.outputs) or "-")
+
+    def handle(self, name: str, payload: bytes, origin_ns: int) -> None:
+        s, c = self.s, self.s.counters
+        spec = s.inputs[name]
+        ic = c.per_input[name]
+        try:
+            frame = decode(payload, spec.schema, robot=s.cfg.robot)
+        except FrameError as e:
+            ic.rejected += 1
+            c.rejected += 1
+            s.log.warning("rejected service=%s input=%s schema=%s field=%s reason=%s", s.name, name, e.schema, e.field,
+                          json.dumps(e.reason))
+            return
+        if spec.mode == "fifo" and ic.last_seq >= 0 and frame.seq > ic.last_seq + 1:
+            gap = frame.seq - ic.last_seq - 1
+            ic.dropped += gap
+            c.dropped += gap
+        ic.last_seq = frame.seq
+        t0 = time.perf_counter()
+        s._origin_ns = origin_ns
+        try:
+            with s.lock:
+                s.on_frame(name, frame)
+            c.processed += 1
+        except FrameError as e:  # semantic rejection raised by the handler
+            ic.rejected += 1
+            c.rejected += 1
+            s.log.warning("rejected service=%s input=%s schema=%s field=%s reason=%s", s.name, name, e.schema, e.field,
+                          json.dumps(e.reason))
+        except Exception as e:
+            c.errors += 1
+            s.log.error("handler_failed service=%s input=%s seq=%d error=%r", s.name, name, frame.seq, e)
+        finally:
+            c.latency_ms_last = (time.perf_counter() - t0) * 1e3
+            c.latencies.append(c.latency_ms_last)
+            if origin_ns:
+                c.e2e_ms_last = (time.time_ns() - origin_ns) / 1e6
+                c.e2e.append(c.e2e_ms_last)
+            s._origin_ns = 0
+
+    def loop(self) -> None:
+        s = self.s
+        period = 1.0 / s.tick_hz if s.tick_hz else None
+        next_tick = time.monotonic() + (period or 0)
+        while not self.stop_event.is_set():
+            timeout = 0.1 if period is None else max(0.0, min(0.1, next_tick - time.monotonic()))
+            item = self.inbox.pop(timeout)
+            if item is not None:
+                self.handle(*item)
+            if period is not None and time.monotonic() >= next_tick:
+                next_tick += period
+                if next_tick < time.monotonic():
+                    next_tick = time.monotonic() + period
+                try:
+                    with s.lock:
+                        s.on_tick()
+                except Exception as e:
+                    s.counters.errors += 1
+                    s.log.error("tick_failed service=%s error=%r", s.name, e)
+
+    def stop(self, *_: Any) -> None:
+        self.stop_event.set()
+        with self.inbox.cond:
+            self.inbox.stopping = True
+            self.inbox.cond.notify_all()
+
+    def shutdown(self) -> None:
+        s = self.s
+        for d in reversed(self._declared):
+            try:
+                d.undeclare()
+            except Exception:
+                pass
+        self._declared.clear()
+        for p in s._publishers.values():
+            try:
+                p.undeclare()
+            except Exception:
+                pass
+        try:
+            s.close()
+        except Exception as e:
+            s.log.error("close_failed service=%s error=%r", s.name, e)
+        if self.own_session and self.session is not None:
+            self.session.close()
+        s.log.info("stopped service=%s received=%d processed=%d rejected=%d dropped=%d published=%d", s.name,
+                   s.counters.received, s.counters.processed, s.counters.rejected, s.counters.dropped,
+                   s.counters.published)
+
+
+def run_service(service: Service, install_signals: bool = True) -> int:
+    """Run ``service`` until SIGINT/SIGTERM; returns the process exit code."""
+    runner = Runner(service)
+    if install_signals:
+        signal.signal(signal.SIGINT, runner.stop)
+        signal.signal(signal.SIGTERM, runner.stop)
+    try:
+        runner.start()
+        runner.loop()
+    finally:
+        runner.shutdown()
+    return 0

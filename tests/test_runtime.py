@@ -1,0 +1,57 @@
+"""The service runtime with a real `tta run relay` process over a real Zenoh router."""
+from __future__ import annotations
+
+import signal
+
+import numpy as np
+import zenoh
+from conftest import status_of, wait_for, wait_service
+
+from common.codec import decode, encode
+from common.frames import LidarScan
+
+
+def scan(seq: int, n: int = 500, robot: str = "r1") -> LidarScan:
+    rng = np.random.default_rng(seq)
+    return LidarScan(robot=robot, seq=seq, stamp_ns=seq * 100_000_000, frame_id="lidar",
+                     points=rng.normal(size=(n, 3)).astype(np.float32), intensity=np.ones(n, np.float32),
+                     point_time_s=np.linspace(0, 0.1, n, dtype=np.float32), ring=np.zeros(n, np.uint16))
+
+
+def test_relay_process_passes_valid_frames_and_counts_them(spawn, session):
+    proc = spawn("run", "relay")
+    wait_service(session, "relay")
+    got: list[bytes] = []
+    session.declare_subscriber("tta/r1/relay/out", zenoh.handlers.Callback(lambda s: got.append(s.payload.to_bytes()),
+                                                                           indirect=False))
+    pub = session.declare_publisher("tta/r1/relay/in", congestion_control=zenoh.CongestionControl.BLOCK)
+    sent = [scan(i) for i in range(20)]
+    for f in sent:
+        pub.put(encode(f))
+    pub.put(b"\xc1 not msgpack")
+    pub.put(encode(scan(99, robot="other")))
+    assert wait_for(lambda: len(got) == 20, 10), f"relay delivered {len(got)}/20\n{proc.log()}"
+    assert [decode(b, LidarScan).seq for b in got] == list(range(20))
+    np.testing.assert_array_equal(decode(got[7]).points, sent[7].points)
+    st = wait_for(lambda: (s := status_of(session, "relay")) and s["rejected"] == 2 and s, 5)
+    assert st["received"] == 22 and st["processed"] == 20 and st["published"] == 20, st
+    assert set(st) >= {"service", "received", "processed", "rejected", "dropped", "published", "latency_ms_last",
+                       "latency_ms_p95"}
+    log = proc.log()
+    assert "Traceback" not in log
+    assert log.count("rejected service=relay") == 2 and "field=robot" in log
+
+
+def test_sigterm_exits_within_two_seconds_and_liveliness_token_goes(spawn, session):
+    proc = spawn("run", "relay")
+    wait_service(session, "relay")
+    events: list[zenoh.SampleKind] = []
+    session.liveliness().declare_subscriber("tta/r1/health/relay", zenoh.handlers.Callback(
+        lambda s: events.append(s.kind), indirect=False), history=True)
+    assert wait_for(lambda: zenoh.SampleKind.PUT in events, 5)
+    dt = proc.stop(signal.SIGTERM)
+    assert dt < 2.0, f"took {dt:.2f}s to exit"
+    assert proc.p.returncode == 0, proc.log()
+    assert "stopped service=relay" in proc.log()
+    assert wait_for(lambda: zenoh.SampleKind.DELETE in events, 3), "liveliness token still present"
+    assert not list(r for r in session.liveliness().get("tta/r1/health/relay", timeout=1) if r.ok is not None)
