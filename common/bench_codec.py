@@ -1,0 +1,182 @@
+"""Codec and transport: encode+decode of a 64 000-point LidarScan and a 400×400×6-layer Grid, and
+publisher→subscriber latency between two processes for ~1 MB frames, raw bytes vs through the codec.
+
+The codec path times encode on the publisher and decode on the subscriber, so the overhead is what
+a service really pays on top of Zenoh.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from common.cmd_bench import write_json
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--repeat", type=int, default=200, help="codec round trips per frame type")
+    p.add_argument("--messages", type=int, default=300, help="messages per latency run")
+    p.add_argument("--hz", type=float, default=50.0, help="publish rate of the latency runs")
+    p.add_argument("--no-shm", action="store_true", help="disable Zenoh shared memory (TCP only)")
+
+
+def lidar_scan(n: int = 64_000):
+    from common.frames import LidarScan
+
+    rng = np.random.default_rng(0)
+    return LidarScan(robot="r1", seq=1, stamp_ns=1, frame_id="lidar", points=rng.normal(size=(n, 3)).astype(np.float32),
+                     intensity=rng.random(n, dtype=np.float32), point_time_s=np.linspace(0, 0.1, n, dtype=np.float32),
+                     ring=(np.arange(n) % 32).astype(np.uint16))
+
+
+def grid_frame():
+    from common.frames import Grid
+
+    rng = np.random.default_rng(1)
+    layers = {k: rng.random((400, 400), dtype=np.float32) for k in
+              ("density_kg_m2", "known", "ground_z", "max_height", "p_plants", "class")}
+    return Grid(robot="r1", seq=1, stamp_ns=1, frame_id="world", origin_xy=np.zeros(2), resolution_m=0.1,
+                layers=layers, robot_xy_yaw=np.zeros(3))
+
+
+def time_roundtrip(frame, repeat: int) -> dict:
+    from common.codec import decode, encode
+
+    model = type(frame)
+    payload = encode(frame)
+    for _ in range(5):
+        decode(encode(frame), model)
+    enc, dec = [], []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        b = encode(frame)
+        t1 = time.perf_counter()
+        decode(b, model)
+        t2 = time.perf_counter()
+        enc.append(t1 - t0)
+        dec.append(t2 - t1)
+    rt = np.median(np.add(enc, dec))
+    return {"bytes": len(payload), "encode_us": float(np.median(enc) * 1e6), "decode_us": float(np.median(dec) * 1e6),
+            "roundtrip_us": float(rt * 1e6), "mb_per_s": float(len(payload) / rt / 1e6)}
+
+
+def _settings(listen: str | None, connect: str | None):
+    from common.config import ZenohSettings
+
+    return ZenohSettings(mode="peer", listen=[listen] if listen else [], connect=[connect] if connect else [])
+
+
+def _subscriber(endpoint: str, n: int, no_shm: bool) -> None:
+    """Child process: listen, receive n messages, print {"raw": [ms...], "codec": [ms...]} as JSON.
+
+    The attachment's 9th byte says whether the message is to be decoded (codec) or only copied out.
+    """
+    import threading
+
+    import zenoh
+
+    from common.bus import zenoh_config
+    from common.codec import decode
+    from common.service import unpack_origin
+
+    cfg = zenoh_config(_settings(endpoint, None))
+    if no_shm:
+        cfg.insert_json5("transport/shared_memory/enabled", "false")
+    s = zenoh.open(cfg)
+    lat: dict[str, list[float]] = {"raw": [], "codec": []}
+    done = threading.Event()
+
+    def cb(sample):
+        data = sample.payload.to_bytes()
+        att = sample.attachment.to_bytes()
+        codec = att[8:9] == b"c"
+        if codec:
+            decode(data)
+        lat["codec" if codec else "raw"].append((time.time_ns() - unpack_origin(sample.attachment)) / 1e6)
+        if len(lat["raw"]) + len(lat["codec"]) >= n:
+            done.set()
+
+    sub = s.declare_subscriber("bench/codec", zenoh.handlers.Callback(cb, indirect=False))
+    print("ready", flush=True)
+    done.wait(120)
+    sub.undeclare()
+    s.close()
+    print(json.dumps(lat), flush=True)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def measure_latency(messages: int, hz: float, no_shm: bool, points: int = 46_000) -> dict:
+    """Alternate raw and codec messages in one run (so machine load hits both alike)."""
+    import zenoh
+
+    from common.bus import zenoh_config
+    from common.codec import encode
+    from common.service import pack_origin
+
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    child = subprocess.Popen([sys.executable, "-c", f"from common.bench_codec import _subscriber; "
+                              f"_subscriber({endpoint!r}, {messages}, {no_shm})"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "ready"
+        cfg = zenoh_config(_settings(None, endpoint))
+        if no_shm:
+            cfg.insert_json5("transport/shared_memory/enabled", "false")
+        s = zenoh.open(cfg)
+        try:
+            pub = s.declare_publisher("bench/codec", congestion_control=zenoh.CongestionControl.BLOCK)
+            time.sleep(1.0)
+            frame = lidar_scan(points)  # 46 000 points ≈ 1 MB frame
+            raw = encode(frame)
+            period = 1.0 / hz
+            for i in range(messages):
+                codec = i % 2 == 1
+                t = time.time_ns()
+                payload = encode(frame) if codec else raw
+                pub.put(payload, attachment=pack_origin(t) + (b"c" if codec else b"r"))
+                time.sleep(max(0.0, period - (time.time_ns() - t) / 1e9))
+            out, _ = child.communicate(timeout=60)
+        finally:
+            s.close()
+    finally:
+        if child.poll() is None:
+            child.kill()
+    lat = json.loads(out.strip().splitlines()[-1])
+    res = {"bytes": len(raw)}
+    for k, v in lat.items():
+        v = np.asarray(v)
+        res[k] = {"received": int(v.size), "p50_ms": float(np.percentile(v, 50)), "p95_ms": float(np.percentile(v, 95))}
+    return res
+
+
+def main(args: argparse.Namespace) -> int:
+    scan = time_roundtrip(lidar_scan(), args.repeat)
+    grid = time_roundtrip(grid_frame(), args.repeat)
+    lat = measure_latency(args.messages, args.hz, args.no_shm)
+    raw, cod = lat["raw"], lat["codec"]
+    raw["bytes"] = lat["bytes"]
+    overhead = (cod["p50_ms"] - raw["p50_ms"]) / raw["p50_ms"] * 100.0
+    print(f"{'what':<34}{'bytes':>10}{'encode us':>12}{'decode us':>12}{'MB/s':>10}")
+    for name, r in (("LidarScan 64k points", scan), ("Grid 400x400x6", grid)):
+        print(f"{name:<34}{r['bytes']:>10}{r['encode_us']:>12.0f}{r['decode_us']:>12.0f}{r['mb_per_s']:>10.0f}")
+    print(f"{'latency 1 MB (2 processes)':<34}{'p50 ms':>10}{'p95 ms':>12}")
+    print(f"{'  raw bytes':<34}{raw['p50_ms']:>10.3f}{raw['p95_ms']:>12.3f}")
+    print(f"{'  through the codec':<34}{cod['p50_ms']:>10.3f}{cod['p95_ms']:>12.3f}")
+    print(f"codec overhead on p50: {overhead:.1f} % (target <= 20 %)")
+    write_json(args.json, {
+        "scan_roundtrip_us": scan["roundtrip_us"], "grid_roundtrip_us": grid["roundtrip_us"],
+        "scan": scan, "grid": grid, "latency_raw_p50_ms": raw["p50_ms"], "latency_raw_p95_ms": raw["p95_ms"],
+        "latency_codec_p50_ms": cod["p50_ms"], "latency_codec_p95_ms": cod["p95_ms"],
+        "latency_frame_bytes": raw["bytes"], "codec_overhead_pct": overhead, "shm": not args.no_shm,
+    })
+    return 0
