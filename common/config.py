@@ -53,6 +53,20 @@ PAPER_CLASSES: tuple[ClassSpec, ...] = (
 CLASS_NAMES: tuple[str, ...] = tuple(c.name for c in PAPER_CLASSES)
 
 
+class LaunchSettings(BaseModel):
+    """What ``tta up`` starts and how it supervises (deploy/launcher.py): the ``[launch]`` table."""
+
+    model_config = ConfigDict(extra="forbid")
+    services: list[str] | None = None  # None = the whole pipeline (common.graph.PIPELINE)
+    router: bool = True  # start a Python Zenoh router listening on zenoh.connect (else connect elsewhere)
+    restart: bool = True
+    backoff_initial_s: float = Field(default=0.5, gt=0)
+    backoff_max_s: float = Field(default=30.0, gt=0)
+    stable_after_s: float = Field(default=10.0, gt=0)  # a child up this long resets its back-off
+    liveliness_timeout_s: float = Field(default=15.0, gt=0)  # alive process without a token -> restart
+    grace_s: float = Field(default=5.0, gt=0)  # SIGTERM -> SIGKILL
+
+
 class TtaConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
     robot: str = DEFAULT_ROBOT
@@ -61,6 +75,7 @@ class TtaConfig(BaseModel):
     classes: list[ClassSpec] = Field(default_factory=lambda: list(PAPER_CLASSES))
     camera_profile: str | None = None
     services: dict[str, dict[str, Any]] = Field(default_factory=dict)
+    launch: LaunchSettings = Field(default_factory=LaunchSettings)
 
     @field_validator("robot")
     @classmethod
