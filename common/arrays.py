@@ -10,6 +10,7 @@ is free) and whether every value must be finite.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Annotated, Any
 
@@ -89,9 +90,8 @@ def to_wire(arr: np.ndarray) -> dict:
 
 def from_wire(value: dict, spec: ArraySpec | None = None) -> np.ndarray:
     """``{dtype, shape, data}`` -> read-only ndarray viewing ``data`` (no copy)."""
-    what = spec.describe() if spec else "an array"
-
     def fail(got: str) -> PydanticCustomError:
+        what = spec.describe() if spec else "an array"
         return PydanticCustomError("array", "expected {expected}, got {got}", {"expected": what, "got": got})
 
     dtype_s, shape, data = value.get("dtype"), value.get("shape"), value.get("data")
@@ -105,7 +105,7 @@ def from_wire(value: dict, spec: ArraySpec | None = None) -> np.ndarray:
         raise fail(f"dtype {dtype_s!r}") from None
     if dt.kind not in "biuf" or dt.byteorder == ">":
         raise fail(f"dtype {dtype_s!r}")
-    n = int(np.prod(shape, dtype=np.int64)) if shape else 1
+    n = math.prod(shape)
     if n * dt.itemsize != len(data):
         raise fail(f"{len(data)} data bytes for shape {tuple(shape)} of {dt.name} ({n * dt.itemsize} needed)")
     return np.frombuffer(data, dtype=dt).reshape(shape)

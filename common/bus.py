@@ -39,3 +39,15 @@ def open_session(settings: ZenohSettings) -> zenoh.Session:
     log.info("zenoh_open mode=%s connect=%s listen=%s", settings.mode, ",".join(settings.connect) or "-",
              ",".join(settings.listen) or "-")
     return zenoh.open(zenoh_config(settings))
+
+
+def wait_connected(session: zenoh.Session, timeout: float = 3.0) -> bool:
+    """Wait until the session has a router or peer (True), or ``timeout`` seconds pass (False)."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if list(session.info.routers_zid()) or list(session.info.peers_zid()):
+            return True
+        time.sleep(0.02)
+    return False

@@ -11,7 +11,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def query_status(session, keys, timeout: float = 2.0) -> tuple[list[str], dict[str, dict]]:
-    """(live service names, service -> status dict) for one robot."""
+    """(live service names, service -> status dict) for one robot.
+
+    A fresh session needs a moment to learn the routes to remote queryables: retry until
+    something answers or ``timeout`` passes.
+    """
+    import time
+
+    from common.bus import wait_connected
+
+    deadline = time.monotonic() + timeout
+    wait_connected(session, timeout)
+    while True:
+        names, status = _query_once(session, keys, max(0.5, min(1.0, deadline - time.monotonic())))
+        if names or time.monotonic() >= deadline:
+            return names, status
+        time.sleep(0.2)
+
+
+def _query_once(session, keys, timeout: float) -> tuple[list[str], dict[str, dict]]:
     live = set()
     for reply in session.liveliness().get(keys.health("*"), timeout=timeout):
         if reply.ok is not None:

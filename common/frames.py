@@ -46,7 +46,10 @@ class Frame(BaseModel):
 
     @classmethod
     def array_specs(cls) -> dict[str, ArraySpec]:
-        """Field name -> ArraySpec for the array fields (optional ones included)."""
+        """Field name -> ArraySpec for the array fields (optional ones included); cached per model."""
+        cached = cls.__dict__.get("_array_specs_cache")
+        if cached is not None:
+            return cached
         out = {}
         for name, info in cls.model_fields.items():
             for m in info.metadata:
@@ -59,6 +62,7 @@ class Frame(BaseModel):
                 for m in getattr(arg, "__metadata__", ()):
                     if isinstance(m, ArraySpec):
                         out[name] = m
+        type.__setattr__(cls, "_array_specs_cache", out)
         return out
 
     @model_validator(mode="after")

@@ -86,9 +86,15 @@ class Output:
 class InputCounters:
     received: int = 0
     rejected: int = 0
-    dropped: int = 0
+    queue_dropped: int = 0  # overflow of our bounded queue
+    seq_gaps: int = 0  # frames missing between consecutive seq numbers (queue drops + transport losses)
     skipped: int = 0
     last_seq: int = -1
+
+    @property
+    def dropped(self) -> int:
+        """Frames lost on this input: every queue drop also shows as a seq gap, so the larger count."""
+        return max(self.queue_dropped, self.seq_gaps)
 
 
 @dataclass
@@ -96,7 +102,6 @@ class Counters:
     received: int = 0
     processed: int = 0
     rejected: int = 0
-    dropped: int = 0
     skipped: int = 0
     published: int = 0
     errors: int = 0
@@ -106,6 +111,10 @@ class Counters:
     latencies: collections.deque = field(default_factory=lambda: collections.deque(maxlen=1000))
     e2e: collections.deque = field(default_factory=lambda: collections.deque(maxlen=1000))
     per_input: dict[str, InputCounters] = field(default_factory=dict)
+
+    @property
+    def dropped(self) -> int:
+        return sum(ic.dropped for ic in self.per_input.values())
 
 
 def _p95(values: collections.deque) -> float:
@@ -201,11 +210,10 @@ class _Inbox:
                 while len(q) >= spec.depth and spec.overflow == "block" and not self.stopping:
                     self.cond.wait(0.1)
                 if len(q) >= spec.depth:
-                    ic.dropped += 1
-                    self.s.counters.dropped += 1
-                    if ic.dropped == 1 or ic.dropped % 100 == 0:
+                    ic.queue_dropped += 1
+                    if ic.queue_dropped == 1 or ic.queue_dropped % 100 == 0:
                         self.s.log.warning("dropped service=%s input=%s reason=queue_full depth=%d total=%d",
-                                           self.s.name, name, spec.depth, ic.dropped)
+                                           self.s.name, name, spec.depth, ic.queue_dropped)
                     return
             q.append((payload, origin_ns))
             self.cond.notify_all()
@@ -329,9 +337,7 @@ class Runner:
                           json.dumps(e.reason))
             return
         if spec.mode == "fifo" and ic.last_seq >= 0 and frame.seq > ic.last_seq + 1:
-            gap = frame.seq - ic.last_seq - 1
-            ic.dropped += gap
-            c.dropped += gap
+            ic.seq_gaps += frame.seq - ic.last_seq - 1
         ic.last_seq = frame.seq
         t0 = time.perf_counter()
         s._origin_ns = origin_ns

@@ -55,3 +55,29 @@ def test_sigterm_exits_within_two_seconds_and_liveliness_token_goes(spawn, sessi
     assert "stopped service=relay" in proc.log()
     assert wait_for(lambda: zenoh.SampleKind.DELETE in events, 3), "liveliness token still present"
     assert not list(r for r in session.liveliness().get("tta/r1/health/relay", timeout=1) if r.ok is not None)
+
+
+def test_tta_status_lists_live_services_with_counters(spawn, session, router):
+    import subprocess
+    import sys
+
+    spawn("run", "relay")
+    wait_service(session, "relay")
+    out = subprocess.run([sys.executable, "-m", "common.cli", "status", "--connect", router, "--log-level", "ERROR"],
+                         capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.strip().splitlines()
+    assert lines[0].split()[:3] == ["service", "received", "processed"]
+    assert any(line.split()[0] == "relay" for line in lines[1:]), out.stdout
+
+
+def test_slow_fifo_consumer_counts_drops_instead_of_growing_without_bound(spawn, session):
+    proc = spawn("run", "relay", "--opt", "depth=4", "--opt", "work_ms=50")
+    wait_service(session, "relay")
+    pub = session.declare_publisher("tta/r1/relay/in")
+    for i in range(60):
+        pub.put(encode(scan(i, n=50)))
+    st = wait_for(lambda: (s := status_of(session, "relay")) and s["processed"] + s["dropped"] >= 60 and s, 20)
+    assert st, status_of(session, "relay")
+    assert st["dropped"] > 0 and st["processed"] >= 4 and st["processed"] + st["dropped"] == 60, st
+    assert "reason=queue_full" in proc.log()
