@@ -24,20 +24,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    import zenoh
-
     from common.bus import open_session
     from common.cli import config_from_args
     from common.keys import Keys
     from replay.recorder import Recorder
+    from replay.recording import parse_key_expr
 
     cfg = config_from_args(args)
     keys = args.keys or [Keys(cfg.robot).all]
     for k in keys:
-        try:
-            zenoh.KeyExpr(k)
-        except Exception as e:
-            raise ValueError(f"--keys {k!r} is not a valid Zenoh key expression: {e}") from None
+        parse_key_expr(k)  # ValueError naming the bad pattern
     if args.seconds is not None and not args.seconds > 0:
         raise ValueError(f"--seconds {args.seconds}: must be positive")
     if args.depth < 1:

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import zenoh
 
 from common.codec import FrameError, decode
-from replay.recording import RecordingWriter
+from replay.recording import RecordingWriter, parse_key_expr
 
 log = logging.getLogger("tta.record")
 
@@ -64,7 +64,7 @@ class Recorder:
         self.session = session
         self.keys = list(keys)
         for k in self.keys:
-            zenoh.KeyExpr(k)  # raises on an invalid key expression
+            parse_key_expr(k)  # ValueError on an invalid key expression
         self.depth, self.max_queue_bytes, self.max_messages = depth, max_queue_bytes, max_messages
         self.writer = RecordingWriter(path, compression=compression, chunk_size=chunk_size,
                                       metadata={"keys": " ".join(self.keys), **(metadata or {})})

@@ -108,13 +108,23 @@ class RecordingDamaged(ValueError):
     """A recording that cannot be read (not MCAP) or, in strict mode, stops before its end."""
 
 
+def parse_key_expr(text: str):
+    """A ``zenoh.KeyExpr``; ValueError with Zenoh's reason (without its source path) if invalid."""
+    import zenoh
+
+    try:
+        return zenoh.KeyExpr(text)
+    except Exception as e:
+        raise ValueError(f"{text!r} is not a valid Zenoh key expression: {str(e).split(' at /')[0]}") from None
+
+
 def key_matcher(keys: Iterable[str] | None):
     """Predicate ``key -> bool`` for Zenoh key-expression patterns (``tta/r1/**``, exact keys too)."""
     if keys is None:
         return lambda key: True
     import zenoh
 
-    exprs = [zenoh.KeyExpr(k) for k in keys]
+    exprs = [parse_key_expr(k) for k in keys]
     cache: dict[str, bool] = {}
 
     def match(key: str) -> bool:
