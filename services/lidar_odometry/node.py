@@ -1,0 +1,63 @@
+"""``tta run lidar_odometry``: ``lidar/scan`` (lossless FIFO, no scan dropped) → ``odom/pose`` (Pose)
+and ``odom/scan`` (DeskewedScan, ``scan_seq`` = the scan's seq), KISS-ICP underneath.
+
+Options (``--opt key=value``; any field of :class:`OdometryConfig`): ``max_range_m`` (default 100,
+the XT-32 reaches 120), ``voxel_size_m`` (default max range / 100), ``deskew``, ``min_points``,
+``max_speed_m_s``, ``max_rate_rad_s``, ``gap_reset_s``, ``degenerate_condition``, ``depth`` (FIFO).
+Skipped scans (duplicate, out of order, too few points) are counted in the status ``extra`` and
+logged once each; resets (gap, jump, NaN pose) are logged with their reason and published with
+``Pose.status = "reset:<reason>"``.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+from common.config import TtaConfig
+from common.frames import DeskewedScan, Frame, LidarScan, Pose
+from common.service import Input, Output, Service
+from services.lidar_odometry.odometry import LidarOdometry, OdometryConfig, Skip
+
+
+class LidarOdometryService(Service):
+    name = "lidar_odometry"
+
+    def __init__(self, cfg: TtaConfig, options: dict | None = None):
+        super().__init__(cfg, options)
+        self.inputs = {"scan": Input("lidar_scan", LidarScan, mode="fifo", depth=int(self.options.get("depth", 64)),
+                                     overflow="block")}
+        self.outputs = {"pose": Output("odom_pose", block=True), "scan": Output("odom_scan", block=True)}
+        opts = dict(self.options)
+        # a jump is a motion several times faster than the robot can drive (robot profile)
+        opts.setdefault("max_speed_m_s", 4.0 * cfg.robot_profile.max_speed_m_s)
+        self.odo_config = OdometryConfig.from_options(opts)
+        self.odometry = LidarOdometry(self.odo_config)
+        self.seq = 0
+
+    def on_frame(self, input_name: str, frame: Frame) -> None:
+        assert isinstance(frame, LidarScan)
+        r = self.odometry.register(frame.points, frame.point_time_s, frame.stamp_ns, frame.seq)
+        if isinstance(r, Skip):
+            self.log.warning("scan_skipped service=%s seq=%d reason=%s detail=%s total=%d", self.name, frame.seq,
+                             r.reason, r.detail.replace(" ", "_"), self.odometry.counters.skipped[r.reason])
+            return
+        if r.reset_reason:
+            self.log.warning("odometry_reset service=%s seq=%d reason=%s", self.name, frame.seq, r.reset_reason)
+        deg = r.degeneracy
+        pose = Pose(robot=self.cfg.robot, seq=self.seq, stamp_ns=r.stamp_ns, frame_id="world",
+                    T_world_lidar=r.T_world_lidar, degenerate=deg.degenerate, condition=deg.condition, status=r.status)
+        scan = DeskewedScan(robot=self.cfg.robot, seq=self.seq, stamp_ns=r.stamp_ns, frame_id="lidar",
+                            points=r.points, intensity=frame.intensity[r.keep], T_world_lidar=r.T_world_lidar,
+                            degenerate=deg.degenerate, scan_seq=frame.seq)
+        self.seq += 1
+        self.publish("pose", pose)
+        self.publish("scan", scan)
+
+    def status_extra(self) -> dict[str, Any]:
+        c = self.odometry.counters
+        return {"registered": c.registered, "skipped": dict(c.skipped), "resets": dict(c.resets),
+                "degenerate": c.degenerate, "voxel_size_m": self.odo_config.voxel_m,
+                "max_range_m": self.odo_config.max_range_m}
+
+
+def make_service(cfg: TtaConfig, options: dict | None = None) -> LidarOdometryService:
+    return LidarOdometryService(cfg, options)

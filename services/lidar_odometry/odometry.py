@@ -1,0 +1,297 @@
+"""LiDAR odometry core around the real KISS-ICP (PRBonn ``kiss-icp`` 1.3): numpy in, poses out, no Zenoh.
+
+One :class:`LidarOdometry` follows one sensor. ``register(points, point_time_s, stamp_ns, seq)``
+returns an :class:`OdometryResult` (``T_world_lidar`` at the scan time ``stamp_ns`` — the sweep
+start — and the deskewed points in the LiDAR frame at that same time) or a :class:`Skip` naming why
+the scan was not used. The world frame is the LiDAR frame of the first accepted scan.
+
+The steps are KISS-ICP's own (``KissICP.register_frame``: deskew → voxelize → adaptive threshold →
+point-to-point ICP against the local voxel map → map update), driven from here so that
+
+- the motion prior is a velocity (twist per second), so scans at any rate or after a short gap get
+  the right initial guess and the right sweep motion for deskewing;
+- KISS-ICP's deskewer normalises each scan's times with min/max (the point at the last time keeps
+  its coordinates) and aborts the process when all times are equal: equal times mean "no deskew";
+- the range filter happens here first (``min_range_m`` … ``max_range_m``) so that every output point
+  keeps its intensity;
+- a NaN pose, a jump beyond the plausible speed, or a gap longer than ``gap_reset_s`` resets the
+  local map (logged reason in ``status``); the new map starts at the last good pose (extrapolated),
+  so the published trajectory stays continuous and never holds NaN.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from kiss_icp.config import KISSConfig
+from kiss_icp.kiss_icp import KissICP
+from kiss_icp.preprocess import Preprocessor
+
+from services.lidar_odometry.degeneracy import DegeneracyReport, assess_degeneracy
+
+# --- SE(3) exponential and logarithm (twist = (v, w): v metres, w radians) ----------------------
+
+
+def _hat(w: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    """Twist ``xi = (v, w)`` (6,) → 4×4 rigid transform (Rodrigues with the left Jacobian V)."""
+    v, w = np.asarray(xi[:3], float), np.asarray(xi[3:], float)
+    th = float(np.linalg.norm(w))
+    W = _hat(w)
+    if th < 1e-9:
+        R = np.eye(3) + W
+        V = np.eye(3) + 0.5 * W
+    else:
+        a, b, c = np.sin(th) / th, (1 - np.cos(th)) / th**2, (th - np.sin(th)) / th**3
+        R = np.eye(3) + a * W + b * W @ W
+        V = np.eye(3) + b * W + c * W @ W
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, V @ v
+    return T
+
+
+def se3_log(T: np.ndarray) -> np.ndarray:
+    """4×4 rigid transform → twist ``(v, w)`` (6,), inverse of :func:`se3_exp`."""
+    R, t = T[:3, :3], T[:3, 3]
+    c = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
+    th = float(np.arccos(c))
+    if th < 1e-9:
+        w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2.0
+        V_inv = np.eye(3) - 0.5 * _hat(w)
+    else:
+        if np.pi - th < 1e-6:  # half turn: axis from the symmetric part
+            A = (R + np.eye(3)) / 2.0
+            axis = A[:, int(np.argmax(np.diag(A)))]
+            w = th * axis / np.linalg.norm(axis)
+        else:
+            w = th / (2.0 * np.sin(th)) * np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+        W = _hat(w)
+        V_inv = np.eye(3) - 0.5 * W + (1.0 / th**2) * (1 - (th * np.sin(th)) / (2 * (1 - np.cos(th)))) * W @ W
+    return np.concatenate([V_inv @ t, w])
+
+
+# --- configuration and results ---------------------------------------------------------------
+
+
+@dataclass
+class OdometryConfig:
+    """Odometry settings; defaults follow KISS-ICP (voxel = max range / 100) and an XT-32 on a UGV.
+
+    ``max_speed_m_s`` / ``max_rate_rad_s`` bound a plausible motion (a jump beyond them resets);
+    ``gap_reset_s``: a time gap longer than this resets (the velocity prior means nothing then);
+    ``degenerate_condition``: the Hessian condition number above which a registration is degenerate.
+    """
+
+    max_range_m: float = 100.0
+    min_range_m: float = 0.5
+    voxel_size_m: float | None = None
+    deskew: bool = True
+    min_points: int = 200
+    max_points_per_voxel: int = 20
+    max_speed_m_s: float = 10.0
+    max_rate_rad_s: float = 4.0
+    gap_reset_s: float = 1.0
+    degenerate_condition: float = 100.0
+    max_num_threads: int = 0
+    max_num_iterations: int = 500
+    convergence_criterion: float = 1e-4
+    initial_threshold_m: float = 2.0
+    min_motion_th_m: float = 0.1
+    fixed_threshold_m: float | None = None
+
+    @property
+    def voxel_m(self) -> float:
+        return float(self.voxel_size_m) if self.voxel_size_m else self.max_range_m / 100.0
+
+    def kiss_config(self) -> KISSConfig:
+        cfg = KISSConfig()
+        cfg.data.max_range = float(self.max_range_m)
+        cfg.data.min_range = float(self.min_range_m)
+        cfg.data.deskew = bool(self.deskew)
+        cfg.mapping.voxel_size = self.voxel_m
+        cfg.mapping.max_points_per_voxel = int(self.max_points_per_voxel)
+        cfg.registration.max_num_threads = int(self.max_num_threads)
+        cfg.registration.max_num_iterations = int(self.max_num_iterations)
+        cfg.registration.convergence_criterion = float(self.convergence_criterion)
+        cfg.adaptive_threshold.initial_threshold = float(self.initial_threshold_m)
+        cfg.adaptive_threshold.min_motion_th = float(self.min_motion_th_m)
+        cfg.adaptive_threshold.fixed_threshold = self.fixed_threshold_m
+        return cfg
+
+    @classmethod
+    def from_options(cls, options: dict) -> OdometryConfig:
+        """Build from service options (``--opt max_range_m=120``); unknown keys are ignored."""
+        names = set(cls.__dataclass_fields__)
+        return cls(**{k: v for k, v in options.items() if k in names})
+
+
+@dataclass
+class OdometryResult:
+    """One registered scan. ``T_world_lidar`` and ``points`` (float32 (M, 3), LiDAR frame) are at
+    ``stamp_ns``; ``keep`` indexes the input points that survived the range filter (for intensity)."""
+
+    T_world_lidar: np.ndarray
+    points: np.ndarray
+    keep: np.ndarray
+    stamp_ns: int
+    seq: int
+    degeneracy: DegeneracyReport
+    status: str = "ok"
+    reset_reason: str | None = None
+
+
+@dataclass
+class Skip:
+    """A scan not used: ``reason`` is one of ``duplicate``, ``out_of_order``, ``too_few_points``,
+    ``bad_input``."""
+
+    reason: str
+    detail: str = ""
+
+
+@dataclass
+class OdometryCounters:
+    registered: int = 0
+    skipped: dict[str, int] = field(default_factory=dict)
+    resets: dict[str, int] = field(default_factory=dict)
+    degenerate: int = 0
+
+
+# --- the odometry ----------------------------------------------------------------------------
+
+
+class LidarOdometry:
+    """KISS-ICP odometry for one sensor (see module docstring)."""
+
+    def __init__(self, config: OdometryConfig | None = None):
+        self.config = config or OdometryConfig()
+        self.counters = OdometryCounters()
+        self._last_seq = -1
+        self._last_stamp_ns = -1
+        self._reset_state(np.eye(4))
+
+    # state ------------------------------------------------------------------------------------
+    def _reset_state(self, T_world_origin: np.ndarray) -> None:
+        c = self.config
+        self.kiss = KissICP(c.kiss_config())
+        # range filtering is done before deskewing (keeps the point/intensity correspondence), so the
+        # deskewer itself filters nothing
+        self._preprocessor = Preprocessor(max_range=1e12, min_range=0.0, deskew=c.deskew,
+                                          max_num_threads=c.max_num_threads)
+        self.T_world_origin = np.array(T_world_origin, float)  # world <- this KISS instance's origin
+        self._T_end: np.ndarray | None = None  # KISS pose (origin frame) at the end time of the last scan
+        self._t_end_s: float | None = None  # stamp (sweep start) of that scan, seconds
+        self.twist = np.zeros(6)  # velocity (v m/s, w rad/s) in the LiDAR frame
+
+    @property
+    def pose(self) -> np.ndarray:
+        """The last T_world_lidar at the last scan's end time (identity before any scan)."""
+        return self.T_world_origin @ (self._T_end if self._T_end is not None else np.eye(4))
+
+    def _count_skip(self, reason: str, detail: str = "") -> Skip:
+        self.counters.skipped[reason] = self.counters.skipped.get(reason, 0) + 1
+        return Skip(reason, detail)
+
+    def _reset(self, reason: str, T_world_at_end: np.ndarray) -> None:
+        self.counters.resets[reason] = self.counters.resets.get(reason, 0) + 1
+        self._reset_state(T_world_at_end)
+
+    # one scan ---------------------------------------------------------------------------------
+    def register(self, points: np.ndarray, point_time_s: np.ndarray, stamp_ns: int, seq: int) -> OdometryResult | Skip:
+        """Register one sweep: ``points`` (N, 3) metres in the LiDAR frame, ``point_time_s`` (N,)
+        seconds after ``stamp_ns`` (sweep start), ``seq`` the scan's sequence number."""
+        c = self.config
+        pts = np.asarray(points, np.float64)
+        times = np.asarray(point_time_s, np.float64).ravel()
+        if pts.ndim != 2 or pts.shape[1] != 3 or times.shape[0] != pts.shape[0]:
+            return self._count_skip("bad_input", f"points {pts.shape} times {times.shape}")
+        if not (np.isfinite(pts).all() and np.isfinite(times).all()):
+            return self._count_skip("bad_input", "non-finite points or times")
+        if self._last_seq >= 0 and (seq == self._last_seq or stamp_ns == self._last_stamp_ns):
+            return self._count_skip("duplicate", f"seq={seq} stamp_ns={stamp_ns}")
+        if self._last_seq >= 0 and (seq < self._last_seq or stamp_ns < self._last_stamp_ns):
+            return self._count_skip("out_of_order", f"seq={seq} after {self._last_seq}")
+        rng = np.linalg.norm(pts, axis=1)
+        keep = np.flatnonzero((rng > c.min_range_m) & (rng < c.max_range_m))
+        if keep.size < c.min_points:
+            return self._count_skip("too_few_points", f"{keep.size} in range < {c.min_points}")
+        pts, times = pts[keep], times[keep]
+        self._last_seq, self._last_stamp_ns = seq, stamp_ns
+
+        t0_s = stamp_ns * 1e-9
+        t_min, t_max = float(times.min()), float(times.max())
+        sweep_s = t_max - t_min
+        # scan-to-scan time from the stamps (sweep starts): robust to sweeps of different spans
+        t_end_s = t0_s
+
+        reset_reason = None
+        if self._t_end_s is not None and t_end_s - self._t_end_s > c.gap_reset_s:
+            reset_reason = "gap"
+            self._reset("gap", self.pose)  # no extrapolation over a long gap: velocity unknown
+
+        result = self._register_kiss(pts, times, sweep_s, t_end_s)
+        if result is None:  # NaN or jump: restart at the predicted pose with this scan
+            reason = self._failure
+            T_pred = self.T_world_origin @ self._prediction(t_end_s)
+            self._reset(reason, T_pred)
+            reset_reason = reason
+            result = self._register_kiss(pts, times, sweep_s, t_end_s)
+            if result is None:  # cannot happen for a first scan (no map: pose = guess), but never NaN
+                return self._count_skip("bad_input", "registration failed after reset")
+        T_end_origin, deskewed_end, sparse = result
+
+        # re-express at the sweep start (stamp_ns): T_start = T_end · exp(−ξ·t_max); p_start = exp(ξ·t_max)·p_end
+        T_back = se3_exp(self.twist * t_max) if t_max > 0 else np.eye(4)
+        T_world_start = self.T_world_origin @ T_end_origin @ np.linalg.inv(T_back)
+        pts_start = deskewed_end @ T_back[:3, :3].T + T_back[:3, 3]
+        deg = assess_degeneracy(sparse, c.degenerate_condition)
+        self.counters.registered += 1
+        self.counters.degenerate += int(deg.degenerate)
+        status = "ok" if reset_reason is None else f"reset:{reset_reason}"
+        return OdometryResult(T_world_lidar=T_world_start, points=pts_start.astype(np.float32), keep=keep,
+                              stamp_ns=int(stamp_ns), seq=int(seq), degeneracy=deg, status=status,
+                              reset_reason=reset_reason)
+
+    def _prediction(self, t_end_s: float) -> np.ndarray:
+        """Constant-velocity prediction of the KISS pose at ``t_end_s``."""
+        if self._T_end is None:
+            return np.eye(4)
+        return self._T_end @ se3_exp(self.twist * (t_end_s - self._t_end_s))
+
+    def _register_kiss(self, pts: np.ndarray, times: np.ndarray, sweep_s: float, t_end_s: float):
+        """KISS-ICP's register_frame with a velocity prior; None (and ``self._failure``) on NaN/jump."""
+        c, k = self.config, self.kiss
+        if c.deskew and sweep_s > 1e-6:
+            sweep_motion = se3_exp(self.twist * sweep_s)
+            frame = self._preprocessor.preprocess(pts, times, sweep_motion)
+        else:  # KISS-ICP aborts on equal times; no spread means nothing to deskew
+            frame = pts
+        source, frame_downsample = k.voxelize(frame)
+        sigma = k.adaptive_threshold.get_threshold()
+        guess = self._prediction(t_end_s)
+        new_pose = k.registration.align_points_to_map(points=source, voxel_map=k.local_map, initial_guess=guess,
+                                                      max_correspondance_distance=3 * sigma, kernel=sigma)
+        new_pose = np.asarray(new_pose, float)
+        if not np.isfinite(new_pose).all():
+            self._failure = "nan_pose"
+            return None
+        if self._T_end is not None:
+            dt = max(t_end_s - self._t_end_s, 1e-3)
+            delta = np.linalg.inv(self._T_end) @ new_pose
+            xi = se3_log(delta) / dt
+            if not np.isfinite(xi).all():
+                self._failure = "nan_pose"
+                return None
+            if np.linalg.norm(xi[:3]) > c.max_speed_m_s or np.linalg.norm(xi[3:]) > c.max_rate_rad_s:
+                self._failure = "jump"
+                return None
+            self.twist = xi
+        k.adaptive_threshold.update_model_deviation(np.linalg.inv(guess) @ new_pose)
+        k.local_map.update(frame_downsample, new_pose)
+        k.last_delta = np.linalg.inv(k.last_pose) @ new_pose
+        k.last_pose = new_pose
+        self._T_end, self._t_end_s = new_pose, t_end_s
+        return new_pose, np.asarray(frame), frame_downsample
