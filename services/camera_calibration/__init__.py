@@ -1,0 +1,2 @@
+"""Camera calibration: raw CMS-V mosaic -> calibrated reflectance cube (service) and the offline
+spectral / intrinsic / extrinsic calibrations (``tta calibrate``)."""
