@@ -85,7 +85,7 @@ def _chromatic(r: np.ndarray, g: np.ndarray, b: np.ndarray) -> tuple[np.ndarray,
     s += b
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = np.divide(np.float32(1.0), s, out=s)
-    return r * inv, g * inv, b * inv
+        return r * inv, g * inv, b * inv
 
 
 def exg(r: np.ndarray, g: np.ndarray, b: np.ndarray) -> np.ndarray:

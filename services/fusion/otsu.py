@@ -14,7 +14,8 @@ DEFAULT_MAX_SAMPLES = 1 << 18
 
 
 def otsu_from_histogram(counts: np.ndarray, edges: np.ndarray) -> float:
-    """Threshold (a value between bin centres) maximising ω0 ω1 (μ0 − μ1)²."""
+    """Threshold (a value between bin centres) maximising ω0 ω1 (μ0 − μ1)² (Otsu 1979); when a run of
+    empty bins makes the maximum a plateau, the middle of the plateau."""
     c = np.asarray(counts, np.float64)
     centres = 0.5 * (edges[:-1] + edges[1:])
     w0 = np.cumsum(c)
@@ -28,8 +29,12 @@ def otsu_from_histogram(counts: np.ndarray, edges: np.ndarray) -> float:
         mu1 = (m[-1] - m) / w1
         between = w0 * w1 * (mu0 - mu1) ** 2
     between[~np.isfinite(between)] = -1.0
-    k = int(np.argmax(between[:-1])) if len(between) > 1 else 0
-    return float(0.5 * (centres[k] + centres[min(k + 1, len(centres) - 1)]))
+    b = between[:-1] if len(between) > 1 else between
+    best = float(b.max())
+    # empty bins between well-separated modes give a plateau of equal variance: take its middle
+    plateau = np.flatnonzero(b >= best * (1.0 - 1e-6))
+    k0, k1 = int(plateau[0]), int(plateau[-1])
+    return float(0.5 * (centres[k0] + centres[min(k1 + 1, len(centres) - 1)]))
 
 
 def otsu_threshold(values: np.ndarray, bins: int = DEFAULT_BINS, max_samples: int = DEFAULT_MAX_SAMPLES,
@@ -65,15 +70,17 @@ class StableThreshold:
     ``alpha`` of each new frame's threshold, ignoring frames with too few finite values (their
     threshold is noise). Starts at ``initial`` (e.g. the training set's threshold) when given."""
 
-    def __init__(self, alpha: float = 0.2, min_values: int = 200, initial: float | None = None):
+    def __init__(self, alpha: float = 0.2, min_values: int = 200, initial: float | None = None,
+                 value_range: tuple[float, float] | None = None):
         self.alpha, self.min_values = float(alpha), int(min_values)
+        self.value_range = value_range
         self.value = float("nan") if initial is None else float(initial)
         self.updates = 0
 
     def update(self, values: np.ndarray) -> float:
         n = int(np.count_nonzero(np.isfinite(values)))
         if n >= self.min_values:
-            t = otsu_threshold(values)
+            t = otsu_threshold(values, value_range=self.value_range)
             if np.isfinite(t):
                 self.value = t if not np.isfinite(self.value) else (1 - self.alpha) * self.value + self.alpha * t
                 self.updates += 1

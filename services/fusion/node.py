@@ -1,0 +1,206 @@
+"""``tta run fusion``: odom/scan + camera/cube (+ camera/rgb) → fusion/cloud (DESIGN §1.2–1.4).
+
+Each deskewed scan is paired with the buffered cube nearest in time; its points are projected with
+the cube's K / T_cam_lidar, z-buffered and bilinearly sampled; the metric, p(c|s) and the expected
+mass density (Eq. 4) go out as one DensityCloud with every point of the scan (``in_fov`` False and
+the prior density where there is no spectrum). A scan that arrives before a cube of its time is held
+up to ``hold_ms``; a scan with no cube within ``tolerance_ms`` is counted (``no_cube``) and still
+published, all points flagged. Bad cubes (missing calibration, all zero, saturated) are rejected
+with a counted FrameError, never a crash.
+
+Options (``--opt key=value`` or ``[services.fusion]``): ``metric`` (ndvi; any of the 13),
+``method`` (index | model), ``model`` (class-model TOML, default the shipped MUUFL fit),
+``tolerance_ms`` (60), ``hold_ms`` (100), ``cube_buffer`` (8), ``prior_density_kg_m2`` (max class
+density), ``zbuffer_cell_px`` (2), ``zbuffer_tol_m`` (0.3), ``zbuffer_tol_rel`` (0.05),
+``index_width`` (0.2), ``blue_nm`` (surrogate blue band; default the shortest), ``threshold_alpha``
+(0.2), ``initial_threshold``, ``saturated_fraction`` (0.5), ``frame`` (lidar | world).
+"""
+from __future__ import annotations
+
+import collections
+import time
+
+import numpy as np
+
+from common.codec import FrameError
+from common.config import TtaConfig
+from common.frames import DeskewedScan, DensityCloud, RgbImage, SpectralCube
+from common.geometry import transform_points
+from common.service import Input, Output, Service
+from services.fusion.classes import GaussianClassModel
+from services.fusion.indices import RGB_METRICS
+from services.fusion.otsu import StableThreshold
+from services.fusion.projection import nearest_sample, project_to_image, spectra_on_points
+from services.fusion.segmentation import DEFAULT_MODEL, Segmenter
+
+CUBE = SpectralCube.schema_id
+
+
+def check_cube(cube: SpectralCube, saturated_fraction: float = 0.5) -> None:
+    """Raise FrameError for a cube fusion cannot use (named field and reason)."""
+    K = cube.K
+    if not (K[0, 0] > 0 and K[1, 1] > 0 and K[2, 2] == 1 and K[2, 0] == 0 and K[2, 1] == 0):
+        raise FrameError(CUBE, "K", "missing or invalid intrinsics (fx, fy > 0 and last row 0 0 1 needed): calibrate the camera")
+    T = cube.T_cam_lidar
+    R = T[:3, :3]
+    if not np.allclose(T[3], (0, 0, 0, 1)) or not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
+        raise FrameError(CUBE, "T_cam_lidar", "missing or invalid LiDAR→camera extrinsics (not a rigid transform)")
+    h, w, b = cube.reflectance.shape
+    if h < 2 or w < 2 or b < 2:
+        raise FrameError(CUBE, "reflectance", f"cube {h}×{w}×{b} is too small (≥ 2×2 pixels and ≥ 2 bands)")
+    if np.any(np.diff(cube.wavelengths_nm) <= 0):
+        raise FrameError(CUBE, "wavelengths_nm", "band centres must increase")
+    if not cube.valid.any():
+        raise FrameError(CUBE, "valid", "no valid pixel (dark or saturated frame)")
+    refl = cube.reflectance
+    finite_max = np.nanmax(np.where(np.isfinite(refl), refl, np.nan)) if np.isfinite(refl).any() else np.nan
+    if not np.isfinite(finite_max) or finite_max <= 0:
+        raise FrameError(CUBE, "reflectance", "all-zero (or non-finite) reflectance: dark frame")
+    sat = float(np.mean(refl[cube.valid] >= 1.5)) if cube.valid.any() else 0.0
+    if sat > saturated_fraction:
+        raise FrameError(CUBE, "reflectance", f"{sat:.0%} of valid pixels saturated (reflectance ≥ 1.5)")
+
+
+class Fusion(Service):
+    name = "fusion"
+    tick_hz = 50.0
+
+    def __init__(self, cfg: TtaConfig, options: dict | None = None):
+        super().__init__(cfg, options)
+        o = self.options
+        self.inputs = {
+            "scan": Input("odom_scan", DeskewedScan, mode="fifo", depth=int(o.get("scan_depth", 16))),
+            "cube": Input("camera_cube", SpectralCube, mode="fifo", depth=int(o.get("cube_depth", 8))),
+            "rgb": Input("camera_rgb", RgbImage, mode="latest"),
+        }
+        self.outputs = {"cloud": Output("fusion_cloud", block=True)}
+        self.tolerance_ns = int(float(o.get("tolerance_ms", 60)) * 1e6)
+        self.hold_s = float(o.get("hold_ms", 100)) / 1e3
+        self.cubes: collections.deque[SpectralCube] = collections.deque(maxlen=int(o.get("cube_buffer", 8)))
+        self.rgb: RgbImage | None = None
+        self.pending: collections.deque[tuple[float, DeskewedScan]] = collections.deque()
+        self.max_pending = int(o.get("max_pending", 8))
+        self.prior = o.get("prior_density_kg_m2")
+        self.prior = None if self.prior is None else float(self.prior)
+        self.cell_px = int(o.get("zbuffer_cell_px", 2))
+        self.tol_m = float(o.get("zbuffer_tol_m", 0.3))
+        self.tol_rel = float(o.get("zbuffer_tol_rel", 0.05))
+        self.sat_frac = float(o.get("saturated_fraction", 0.5))
+        self.out_frame = str(o.get("frame", "lidar"))
+        if self.out_frame not in ("lidar", "world"):
+            raise ValueError(f"fusion option frame={self.out_frame!r}: expected lidar or world")
+        method = str(o.get("method", "index"))
+        model_path = o.get("model")
+        model = GaussianClassModel.load(model_path or DEFAULT_MODEL) if (method == "model" or model_path
+                                                                          or DEFAULT_MODEL.is_file()) else None
+        init = o.get("initial_threshold")
+        self.seg = Segmenter(cfg.classes, metric=str(o.get("metric", "ndvi")), method=method, model=model,
+                             width=float(o.get("index_width", 0.2)),
+                             blue_nm=None if o.get("blue_nm") is None else float(o["blue_nm"]),
+                             threshold=StableThreshold(float(o.get("threshold_alpha", 0.2)),
+                                                       initial=None if init is None else float(init)))
+        self.class_names = [c.name for c in cfg.classes]
+        self.seq = 0
+        self.stats = collections.Counter()
+
+    # --- inputs -------------------------------------------------------------------------------
+    def on_frame(self, input_name: str, frame) -> None:
+        if input_name == "cube":
+            check_cube(frame, self.sat_frac)
+            self.cubes.append(frame)
+            self.stats["cubes"] += 1
+            self._flush(force=False)
+        elif input_name == "rgb":
+            self.rgb = frame
+        else:
+            self.pending.append((time.monotonic(), frame))
+            self._flush(force=False)
+
+    def on_tick(self) -> None:
+        self._flush(force=False)
+
+    def close(self) -> None:
+        if self.pending:  # publishers are gone at shutdown: say what was not fused
+            self.log.warning("unfused_at_shutdown service=fusion scans=%d", len(self.pending))
+
+    def _flush(self, force: bool) -> None:
+        """Fuse pending scans whose cube can no longer get closer (or that waited hold_ms)."""
+        now = time.monotonic()
+        while self.pending:
+            t_in, scan = self.pending[0]
+            newest = self.cubes[-1].stamp_ns if self.cubes else -1
+            ready = (force or newest >= scan.stamp_ns or now - t_in >= self.hold_s
+                     or len(self.pending) > self.max_pending)
+            if not ready:
+                return
+            self.pending.popleft()
+            self._fuse(scan)
+
+    def _nearest_cube(self, stamp_ns: int) -> SpectralCube | None:
+        if not self.cubes:
+            return None
+        best = min(self.cubes, key=lambda c: abs(c.stamp_ns - stamp_ns))
+        return best if abs(best.stamp_ns - stamp_ns) <= self.tolerance_ns else None
+
+    # --- the work -----------------------------------------------------------------------------
+    def _rgb_for(self, pts: np.ndarray, idx: np.ndarray) -> np.ndarray | None:
+        """RGB (M, 3) 0..1 of the points ``idx`` from the latest RGB frame, None when it does not cover all."""
+        if self.rgb is None or self.seg.metric not in RGB_METRICS | {"evi"} or idx.size == 0:
+            return None
+        img = self.rgb.image
+        uv, _, inside = project_to_image(pts[idx], self.rgb.K, self.rgb.T_cam_lidar, img.shape[1], img.shape[0],
+                                         self.rgb.distortion)
+        if not inside.all():
+            self.stats["rgb_partial"] += 1
+            return None
+        return nearest_sample(img, uv).astype(np.float32) / 255.0
+
+    def _fuse(self, scan: DeskewedScan) -> None:
+        pts = scan.points
+        n = pts.shape[0]
+        C = len(self.class_names)
+        prob = np.zeros((n, C), np.float32)
+        index = np.full(n, np.nan, np.float32)
+        in_fov = np.zeros(n, bool)
+        cube = self._nearest_cube(scan.stamp_ns)
+        metric = self.seg.metric
+        if cube is None:
+            self.stats["no_cube"] += 1
+            if self.stats["no_cube"] == 1 or self.stats["no_cube"] % 100 == 0:
+                self.log.warning("no_cube service=fusion scan_seq=%d stamp_ns=%d cubes=%d tolerance_ms=%.0f total=%d",
+                                 scan.seq, scan.stamp_ns, len(self.cubes), self.tolerance_ns / 1e6, self.stats["no_cube"])
+        else:
+            idx, spec, counts = spectra_on_points(pts, cube.reflectance, cube.valid, cube.K, cube.T_cam_lidar,
+                                                  cube.distortion, self.cell_px, self.tol_m, self.tol_rel)
+            self.stats["points_inside"] += counts["inside"]
+            self.stats["points_occluded"] += counts["occluded"]
+            self.stats["points_invalid_pixel"] += counts["invalid_pixel"]
+            if idx.size:
+                res = self.seg.run(spec, cube.wavelengths_nm, self._rgb_for(pts, idx))
+                good = idx[res.ok]
+                index[idx] = res.index
+                prob[good] = res.class_prob[res.ok]
+                in_fov[good] = True
+                metric = metric if res.method == "index" else f"{metric}+model"
+            self.stats["fused"] += 1
+        density = self.seg.densities(prob, in_fov, self.prior)
+        self.stats["points"] += n
+        self.stats["points_in_fov"] += int(in_fov.sum())
+        T = scan.T_world_lidar
+        out_pts = pts if self.out_frame == "lidar" else transform_points(T, pts).astype(np.float32)
+        cloud = DensityCloud(robot=self.cfg.robot, seq=self.seq, stamp_ns=scan.stamp_ns, frame_id=self.out_frame,
+                             points=out_pts, density_kg_m2=density, class_prob=prob, class_names=self.class_names,
+                             index=index, in_fov=in_fov, T_world_lidar=T, metric=metric,
+                             scan_seq=scan.scan_seq if scan.scan_seq >= 0 else scan.seq)
+        self.seq += 1
+        self.publish("cloud", cloud)
+
+    def status_extra(self) -> dict:
+        t = self.seg.threshold.value
+        return {**dict(self.stats), "pending": len(self.pending), "cubes_buffered": len(self.cubes),
+                "threshold": None if not np.isfinite(t) else round(float(t), 4), "metric": self.seg.metric,
+                "method": self.seg.method, "model_fallbacks": self.seg.fallbacks}
+
+
+def make_service(cfg: TtaConfig, options: dict | None = None) -> Fusion:
+    return Fusion(cfg, options)

@@ -1,0 +1,95 @@
+"""`tta run fusion` as a real process over a real router: scan + cube in, DensityCloud out."""
+from __future__ import annotations
+
+import numpy as np
+import zenoh
+from conftest import status_of, wait_for, wait_service
+
+from common.codec import decode, encode
+from common.frames import DeskewedScan, DensityCloud, SpectralCube
+
+WL = np.array([550, 590, 630, 670, 710, 750, 790, 830], np.float32)
+LEAF = np.array([0.055, 0.045, 0.037, 0.084, 0.236, 0.339, 0.361, 0.375], np.float32)
+ASPHALT = np.array([0.198, 0.205, 0.208, 0.213, 0.22, 0.225, 0.227, 0.228], np.float32)
+H, W = 60, 80
+K = np.array([[60.0, 0, 40.0], [0, 60.0, 30.0], [0, 0, 1]])
+T_CAM_LIDAR = np.eye(4)
+T_CAM_LIDAR[:3, :3] = [[0, -1, 0], [0, 0, -1], [1, 0, 0]]
+
+
+def cube(seq: int, stamp_ns: int, K=K, reflectance=None) -> SpectralCube:
+    if reflectance is None:
+        reflectance = np.empty((H, W, 8), np.float32)
+        reflectance[:, : W // 2] = LEAF  # image left = lidar +y
+        reflectance[:, W // 2:] = ASPHALT
+    return SpectralCube(robot="r1", seq=seq, stamp_ns=stamp_ns, frame_id="camera", reflectance=reflectance,
+                        wavelengths_nm=WL, fwhm_nm=np.full(8, 30, np.float32), valid=np.ones((H, W), bool),
+                        K=np.asarray(K, float), distortion=np.zeros(5), T_cam_lidar=T_CAM_LIDAR)
+
+
+def scan(seq: int, stamp_ns: int) -> DeskewedScan:
+    y, z = np.meshgrid(np.linspace(-2.5, 2.5, 41), np.linspace(-1.5, 1.5, 21))
+    wall = np.stack([np.full(y.size, 5.0), y.ravel(), z.ravel()], axis=1)
+    behind = wall * np.array([-1.0, 1.0, 1.0])
+    pts = np.concatenate([wall, behind]).astype(np.float32)
+    T = np.eye(4)
+    T[:3, 3] = (1.0, 2.0, 0.0)
+    return DeskewedScan(robot="r1", seq=seq, stamp_ns=stamp_ns, frame_id="lidar", points=pts,
+                        intensity=np.ones(len(pts), np.float32), T_world_lidar=T, scan_seq=100 + seq)
+
+
+def _collect(session):
+    got: list[DensityCloud] = []
+    session.declare_subscriber("tta/r1/fusion/cloud", zenoh.handlers.Callback(
+        lambda s: got.append(decode(s.payload.to_bytes(), DensityCloud)), indirect=False))
+    return got, session.declare_publisher("tta/r1/camera/cube", congestion_control=zenoh.CongestionControl.BLOCK), \
+        session.declare_publisher("tta/r1/odom/scan", congestion_control=zenoh.CongestionControl.BLOCK)
+
+
+def test_fusion_process_turns_scan_and_cube_into_density_cloud_with_every_point(spawn, session):
+    proc = spawn("run", "fusion")
+    wait_service(session, "fusion")
+    got, pub_cube, pub_scan = _collect(session)
+    pub_cube.put(encode(cube(0, 1_000_000_000)))
+    s = scan(0, 1_010_000_000)
+    pub_scan.put(encode(s))
+    assert wait_for(lambda: len(got) == 1, 10), proc.log()
+    c = got[0]
+    n = len(s.points)
+    assert c.points.shape == (n, 3) and c.density_kg_m2.shape == (n,) and c.scan_seq == 100
+    np.testing.assert_array_equal(c.points, s.points)
+    np.testing.assert_array_equal(c.T_world_lidar, s.T_world_lidar)
+    wall = np.arange(n) < n // 2
+    # inside the image: |y| ≤ 5·40/60 and |z| ≤ 5·30/60 on the wall; nothing behind the camera
+    inside = wall & (np.abs(s.points[:, 1]) <= 5 * 39 / 60) & (np.abs(s.points[:, 2]) <= 5 * 29 / 60)
+    assert not c.in_fov[~wall].any()
+    assert c.in_fov.sum() == inside.sum() > 100
+    leaf = c.in_fov & (s.points[:, 1] > 0.3)
+    road = c.in_fov & (s.points[:, 1] < -0.3)
+    assert np.all(c.density_kg_m2[leaf] < 100) and np.all(c.density_kg_m2[road] > 2000)
+    assert np.all(c.density_kg_m2[~c.in_fov] == 2400.0)  # conservative prior
+    assert np.isnan(c.index[~c.in_fov]).all() and (c.index[leaf] > 0.7).all()
+    np.testing.assert_allclose(c.class_prob[c.in_fov].sum(axis=1), 1.0, atol=1e-5)
+    assert "Traceback" not in proc.log()
+
+
+def test_fusion_rejects_bad_cubes_and_still_publishes_scans_without_a_cube(spawn, session):
+    proc = spawn("run", "fusion", "--opt", "tolerance_ms=50", "--opt", "hold_ms=20")
+    wait_service(session, "fusion")
+    got, pub_cube, pub_scan = _collect(session)
+    pub_cube.put(encode(cube(0, 1_000_000_000, K=np.zeros((3, 3)))))          # missing calibration
+    pub_cube.put(encode(cube(1, 1_000_000_000, reflectance=np.zeros((H, W, 8), np.float32))))  # dark frame
+    pub_cube.put(b"\x93garbage")
+    pub_scan.put(encode(scan(0, 1_000_000_000)))                                   # no usable cube at all
+    assert wait_for(lambda: len(got) == 1, 10), proc.log()
+    assert not got[0].in_fov.any() and np.all(got[0].density_kg_m2 == 2400.0)
+    pub_cube.put(encode(cube(2, 2_000_000_000)))
+    pub_scan.put(encode(scan(1, 3_000_000_000)))                                   # 1 s away: out of tolerance
+    pub_scan.put(encode(scan(2, 2_020_000_000)))                                   # within tolerance
+    assert wait_for(lambda: len(got) == 3, 10), proc.log()
+    assert not got[1].in_fov.any() and got[2].in_fov.sum() > 100
+    st = wait_for(lambda: (x := status_of(session, "fusion")) and x["rejected"] == 3 and x, 5)
+    assert st, status_of(session, "fusion")
+    assert st["extra"]["no_cube"] == 2 and st["extra"]["fused"] == 1 and st["published"] == 3, st
+    log = proc.log()
+    assert "Traceback" not in log and "field=K" in log and "field=reflectance" in log
