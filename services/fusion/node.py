@@ -156,13 +156,16 @@ class Fusion(Service):
         return nearest_sample(img, uv).astype(np.float32) / 255.0
 
     def _fuse(self, scan: DeskewedScan) -> None:
+        self.publish("cloud", self.build_cloud(scan, self._nearest_cube(scan.stamp_ns)))
+
+    def build_cloud(self, scan: DeskewedScan, cube: SpectralCube | None) -> DensityCloud:
+        """The DensityCloud of one scan with its paired cube (None: no cube in tolerance)."""
         pts = scan.points
         n = pts.shape[0]
         C = len(self.class_names)
         prob = np.zeros((n, C), np.float32)
         index = np.full(n, np.nan, np.float32)
         in_fov = np.zeros(n, bool)
-        cube = self._nearest_cube(scan.stamp_ns)
         metric = self.seg.metric
         if cube is None:
             self.stats["no_cube"] += 1
@@ -193,7 +196,7 @@ class Fusion(Service):
                              index=index, in_fov=in_fov, T_world_lidar=T, metric=metric,
                              scan_seq=scan.scan_seq if scan.scan_seq >= 0 else scan.seq)
         self.seq += 1
-        self.publish("cloud", cloud)
+        return cloud
 
     def status_extra(self) -> dict:
         t = self.seg.threshold.value

@@ -1,0 +1,289 @@
+"""Table I of the paper on real spectra: the 13 metrics + Otsu and the fitted class model, Plants vs ¬Plants.
+
+    tta bench segmentation --build-muufl out/muufl.npz --points 1000000 --json out/seg.json
+    tta bench segmentation --points 6228592 --json out/seg_paper_size.json   # the paper's dataset size
+    tta bench segmentation --data FILE.npz [--fit] [--fusion-rate] --json OUT
+
+Without ``--data`` a MUUFL set (``test`` split of the spectra) is built in memory. ``gmm`` uses the
+shipped class model (fitted on the ``train`` split, another seed); ``--fit`` also fits a model on a
+freshly built ``train``-split set and scores it on the same held-out test set (``gmm_fit``). Also
+scores NDVI + Otsu on the real Sentinel-2 patch, and with ``--fusion-rate`` times the fusion of
+64 k-point scans with a 426×339×8 cube (goal: 20 scans/s).
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from common.cmd_bench import write_json
+from common.config import PAPER_CLASSES, PLANTS
+
+PAPER_MS = {"ndvi": 67.8, "ed": 430.1, "sa": 883.7, "bc": 1589.4}
+PAPER_OTHERS_MS = 195.0  # "others 60–195 ms": the slowest of them bounds each
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--data", default=None, help="labelled set .npz (DESIGN §4)")
+    g.add_argument("--build-muufl", default=None, metavar="OUT.npz", help="build a MUUFL set, save it, score it")
+    p.add_argument("--points", type=int, default=None,
+                   help="points to build (default 1000000) / to time on (a --data set is tiled up to it)")
+    p.add_argument("--seed", type=int, default=1, help="seed of the built set (the shipped model used 0)")
+    p.add_argument("--split", choices=("test", "train", "all"), default="test", help="MUUFL spectra to build from")
+    p.add_argument("--fit", action="store_true", help="also fit a model on a train-split set and score it (held out)")
+    p.add_argument("--model", default=None, help="class model TOML for gmm (default: the shipped one)")
+    p.add_argument("--repeat", type=int, default=3, help="timing runs per metric (best is reported)")
+    p.add_argument("--fusion-rate", action="store_true", help="time the fusion of 64k-point scans")
+    p.add_argument("--no-sentinel", action="store_true", help="skip the Sentinel-2 patch")
+
+
+def scores(pred: np.ndarray, truth: np.ndarray) -> dict:
+    """IoU, precision, recall, accuracy, F1, specificity of Plants (pred/truth bool)."""
+    tp = int(np.count_nonzero(pred & truth))
+    fp = int(np.count_nonzero(pred & ~truth))
+    fn = int(np.count_nonzero(~pred & truth))
+    tn = int(truth.size - tp - fp - fn)
+
+    def r(a, b):
+        return float(a / b) if b else float("nan")
+    return {"iou": r(tp, tp + fp + fn), "precision": r(tp, tp + fp), "recall": r(tp, tp + fn),
+            "accuracy": r(tp + tn, truth.size), "f1": r(2 * tp, 2 * tp + fp + fn), "specificity": r(tn, tn + fp)}
+
+
+def fp_by_class(pred: np.ndarray, labels: np.ndarray, classes: list[str], plant_names: set[str]) -> dict:
+    out = {}
+    for ci, c in enumerate(classes):
+        if c in plant_names:
+            continue
+        sel = labels == ci
+        if sel.any():
+            out[c] = float(pred[sel].mean())
+    return out
+
+
+def _best_ms(fn, repeat: int):
+    best, out = float("inf"), None
+    for _ in range(max(1, repeat)):
+        t0 = time.perf_counter()
+        out = fn()
+        best = min(best, (time.perf_counter() - t0) * 1e3)
+    return best, out
+
+
+def _tile(a: np.ndarray | None, n: int) -> np.ndarray | None:
+    if a is None or a.shape[0] == n:
+        return a
+    reps = -(-n // a.shape[0])
+    return np.ascontiguousarray(np.concatenate([a] * reps)[:n]) if reps > 1 else np.ascontiguousarray(a[:n])
+
+
+def run_metrics(ds, reference: np.ndarray, repeat: int, time_points: int | None) -> dict:
+    from services.fusion.indices import METRICS, PLANTS_HIGH, compute_metric
+    from services.fusion.otsu import binarize, otsu_threshold
+    from services.fusion.segmentation import METRIC_RANGE
+
+    plant_names = {c.name for c in PAPER_CLASSES if c.macro == PLANTS}
+    truth = np.isin(np.asarray(ds.classes)[ds.labels], list(plant_names))
+    n_t = time_points or ds.labels.size
+    spec_t, rgb_t = _tile(ds.spectra, n_t), _tile(ds.rgb, n_t)
+    out = {}
+    for m in METRICS:
+        def seg(spec, rgb, m=m):
+            v = compute_metric(m, spec, ds.wavelengths_nm, rgb=rgb, reference=reference)
+            t = otsu_threshold(v, value_range=METRIC_RANGE.get(m))
+            return binarize(v, t, PLANTS_HIGH[m]), t
+        ms, _ = _best_ms(lambda: seg(spec_t, rgb_t), repeat)
+        pred, t = seg(ds.spectra, ds.rgb)
+        out[m] = {**scores(pred, truth), "ms": ms, "threshold": t,
+                  "fp_rate_by_class": fp_by_class(pred, ds.labels, ds.classes, plant_names),
+                  "blue": "rgb" if ds.rgb is not None else "surrogate band"}
+        print(f"  {m:<6} done ({ms:.1f} ms)", flush=True)
+    return out
+
+
+def run_model(name: str, model, ds, time_points: int | None, extra: dict) -> dict:
+    from services.fusion.segmentation import align_columns, plants_mask_from_prob
+
+    plant_names = {c.name for c in PAPER_CLASSES if c.macro == PLANTS}
+    truth = np.isin(np.asarray(ds.classes)[ds.labels], list(plant_names))
+    names = [c.name for c in PAPER_CLASSES]
+    t0 = time.perf_counter()
+    prob, ok = model.predict(ds.spectra, ds.wavelengths_nm)
+    pred = plants_mask_from_prob(align_columns(prob, model.class_names, names), list(PAPER_CLASSES)) & ok
+    ms = (time.perf_counter() - t0) * 1e3
+    if time_points and time_points != ds.labels.size:
+        spec_t = _tile(ds.spectra, time_points)
+        t0 = time.perf_counter()
+        model.predict(spec_t, ds.wavelengths_nm)
+        ms = (time.perf_counter() - t0) * 1e3
+    res = {**scores(pred, truth), "ms": ms, "fp_rate_by_class": fp_by_class(pred, ds.labels, ds.classes, plant_names),
+           **extra}
+    if ds.material is not None and ds.material_names:
+        cloth = [i for i, mname in enumerate(ds.material_names) if mname.endswith("Cloth")
+                 and mname != "RedCloth"]
+        sel = np.isin(ds.material, cloth)
+        if sel.any():
+            res["cloth_to_plants"] = float(pred[sel].mean())
+    print(f"  {name:<6} done ({ms:.1f} ms)", flush=True)
+    return res
+
+
+def cloth_rate(ds, metric_pred: np.ndarray) -> float | None:
+    if ds.material is None or not ds.material_names:
+        return None
+    cloth = [i for i, m in enumerate(ds.material_names) if m.endswith("Cloth") and m != "RedCloth"]
+    sel = np.isin(ds.material, cloth)
+    return float(metric_pred[sel].mean()) if sel.any() else None
+
+
+def run_sentinel() -> dict | None:
+    from services.fusion.sentinel import load_patch, segment_patch
+
+    try:
+        scenes, lulc = load_patch()
+    except FileNotFoundError as e:
+        print(f"  sentinel-2 skipped: {e}")
+        return None
+    r = segment_patch(scenes, lulc)
+    pred, truth, th = r["pooled"]
+    out = {"n_labelled_pixels": r["n_labelled"], "n_vegetation": r["n_vegetation"], "n_artificial": r["n_artificial"],
+           "dates": len(r["per_date"]),
+           "ndvi": {**scores(pred, truth), "threshold": th},
+           "ndvi_per_date": [{**scores(p, t), "threshold": x} for p, t, x in r["per_date"]]}
+    return out
+
+
+def run_fusion_rate(n_scans: int = 40) -> dict:
+    """In-process fusion of 64 k-point scans with a 426×339×8 cube: projection → Eq. 4 → encode."""
+    from common.codec import encode
+    from common.config import TtaConfig
+    from common.frames import DeskewedScan, SpectralCube
+    from services.fusion.muufl_set import build_muufl_set, camera_bands
+    from services.fusion.node import Fusion
+
+    rng = np.random.default_rng(0)
+    centres, fwhm = camera_bands()
+    h, w = 339, 426
+    ds = build_muufl_set(h * w, seed=5)
+    refl = ds.spectra.reshape(h, w, -1)
+    K = np.array([[400.0, 0, w / 2], [0, 400.0, h / 2], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, :3] = [[0, -1, 0], [0, 0, -1], [1, 0, 0]]
+    cube = SpectralCube(robot="r1", seq=0, stamp_ns=0, frame_id="camera", reflectance=refl, wavelengths_nm=centres,
+                        fwhm_nm=fwhm, valid=np.ones((h, w), bool), K=K, distortion=np.zeros(5), T_cam_lidar=T)
+    # an XT-32-like sweep: 32 rings × 2000 azimuths = 64 000 points: ground 1.8 m below, a wavy wall
+    az = np.linspace(-np.pi, np.pi, 2000, endpoint=False)
+    el = np.radians(np.linspace(15, -16, 32))
+    A, E = np.meshgrid(az, el)
+    wall = 8.0 + 4.0 * np.sin(3 * A)
+    with np.errstate(divide="ignore"):
+        ground = np.where(E < 0, 1.8 / np.sin(-E), np.inf)
+    r = np.minimum(wall, ground) + rng.normal(0, 0.02, A.shape)
+    pts = np.stack([r * np.cos(E) * np.cos(A), r * np.cos(E) * np.sin(A), r * np.sin(E)], -1).reshape(-1, 3)
+    scan = DeskewedScan(robot="r1", seq=0, stamp_ns=0, frame_id="lidar", points=pts.astype(np.float32),
+                        intensity=np.ones(len(pts), np.float32), T_world_lidar=np.eye(4))
+    out = {}
+    for method in ("index", "model"):
+        f = Fusion(TtaConfig(), {"method": method})
+        f.build_cloud(scan, cube)  # warm-up
+        t = []
+        for _ in range(n_scans):
+            t0 = time.perf_counter()
+            c = f.build_cloud(scan, cube)
+            encode(c)
+            t.append((time.perf_counter() - t0) * 1e3)
+        t = np.array(t)
+        out[method] = {"points_per_scan": int(len(pts)), "points_in_fov": int(c.in_fov.sum()),
+                       "ms_median": float(np.median(t)), "ms_p95": float(np.percentile(t, 95)),
+                       "scans_per_s": float(1e3 / np.median(t)), "keeps_up_20hz": bool(np.percentile(t, 95) < 50.0)}
+        print(f"  fusion {method}: {out[method]['ms_median']:.1f} ms/scan median, "
+              f"p95 {out[method]['ms_p95']:.1f} ms ({out[method]['points_in_fov']} points in the camera)")
+    return out
+
+
+def print_table(title: str, methods: dict) -> None:
+    print(f"\n{title}")
+    print(f"{'method':<10}{'IoU':>7}{'Prec':>7}{'Rec':>7}{'Acc':>7}{'F1':>7}{'Spec':>7}{'Δt ms':>10}{'paper ms':>10}"
+          f"{'cloth→P':>9}")
+    for m, r in methods.items():
+        paper = PAPER_MS.get(m, PAPER_OTHERS_MS if len(m) <= 5 and m not in ("gmm",) else float("nan"))
+        cl = r.get("cloth_to_plants")
+        print(f"{m:<10}{r['iou']:7.3f}{r['precision']:7.3f}{r['recall']:7.3f}{r['accuracy']:7.3f}{r['f1']:7.3f}"
+              f"{r['specificity']:7.3f}{r.get('ms', float('nan')):10.1f}{paper:10.1f}"
+              f"{'' if cl is None else f'{cl:9.4f}'}")
+
+
+def main(args: argparse.Namespace) -> int:
+    from services.fusion.classes import GaussianClassModel
+    from services.fusion.cmd_fit_classes import DEFAULT_WEIGHTS
+    from services.fusion.indices import compute_metric
+    from services.fusion.muufl_set import LabelledSet, build_muufl_set
+    from services.fusion.segmentation import DEFAULT_MODEL
+
+    t0 = time.perf_counter()
+    if args.data:
+        ds = LabelledSet.load(args.data)
+        source = args.data
+    else:
+        n = args.points or 1_000_000
+        print(f"building a MUUFL set: {n} points, split={args.split}, seed={args.seed}", flush=True)
+        ds = build_muufl_set(n, seed=args.seed, split=args.split)
+        source = f"MUUFL ASD, split={args.split}, seed={args.seed}"
+        if args.build_muufl:
+            ds.save(args.build_muufl)
+            print(f"wrote {args.build_muufl}")
+    time_points = args.points if args.points and args.points != ds.labels.size else None
+    model = GaussianClassModel.load(args.model or DEFAULT_MODEL)
+    if (ds.meta or {}).get("split") == "train" and not args.model:
+        print("WARNING: this set is built from the train split the shipped model was fitted on: its gmm scores are "
+              "not held out")
+    ref = model.plants_reference([c.name for c in PAPER_CLASSES if c.macro == PLANTS])
+    print(f"scoring {ds.labels.size} points ({source}); Plants reference profile from the model's training set")
+    methods = run_metrics(ds, ref, args.repeat, time_points)
+    for m, r in methods.items():
+        cl = cloth_rate(ds, _pred_for(m, r, ds, ref, compute_metric))
+        if cl is not None:
+            r["cloth_to_plants"] = cl
+    held = {"model": str(args.model or DEFAULT_MODEL.name), "fitted_on": model.provenance.get("set", {}),
+            "held_out": (ds.meta or {}).get("split") != "train"}
+    methods["gmm"] = run_model("gmm", model, ds, time_points, held)
+    if args.fit:
+        train = build_muufl_set(min(ds.labels.size, 200_000), seed=args.seed + 1000, split="train")
+        fitted = GaussianClassModel.fit(train.spectra, train.wavelengths_nm, train.labels, train.classes,
+                                        groups=train.material, group_names=train.material_names, mixed=train.mixed,
+                                        class_weights=DEFAULT_WEIGHTS)
+        methods["gmm_fit"] = run_model("gmm_fit", fitted, ds, time_points,
+                                       {"fitted_on": {"split": "train", "seed": args.seed + 1000,
+                                                      "n_points": int(train.labels.size)}, "held_out": True})
+        uni = GaussianClassModel.fit(train.spectra, train.wavelengths_nm, train.labels, train.classes,
+                                     groups=train.material, group_names=train.material_names, mixed=train.mixed,
+                                     priors="uniform", class_weights={})
+        methods["gmm_uniform"] = run_model("gmm_uniform", uni, ds, time_points,
+                                           {"fitted_on": {"split": "train", "seed": args.seed + 1000,
+                                                          "priors": "uniform (Eq. 4 as written)"}, "held_out": True})
+    result = {"n_points": int(ds.labels.size), "timed_points": int(time_points or ds.labels.size), "source": source,
+              "class_counts": {c: int((ds.labels == i).sum()) for i, c in enumerate(ds.classes)}, "methods": methods}
+    print_table(f"Table I — Plants vs ¬Plants, {ds.labels.size} points ({source}), Δt on "
+                f"{time_points or ds.labels.size} points", methods)
+    if not args.no_sentinel:
+        s2 = run_sentinel()
+        if s2:
+            result["sentinel2"] = s2
+            print_table(f"Sentinel-2 patch (real, {s2['n_labelled_pixels']} labelled px × {s2['dates']} dates: "
+                        f"{s2['n_vegetation']} vegetation, {s2['n_artificial']} artificial per date), NDVI + Otsu",
+                        {"ndvi": s2["ndvi"]})
+    if args.fusion_rate:
+        result["fusion_rate"] = run_fusion_rate()
+    result["wall_s"] = time.perf_counter() - t0
+    write_json(args.json, result)
+    return 0
+
+
+def _pred_for(m: str, r: dict, ds, ref, compute_metric) -> np.ndarray:
+    from services.fusion.indices import PLANTS_HIGH
+    from services.fusion.otsu import binarize
+
+    v = compute_metric(m, ds.spectra, ds.wavelengths_nm, rgb=ds.rgb, reference=ref)
+    return binarize(v, r["threshold"], PLANTS_HIGH[m])
