@@ -17,7 +17,14 @@ from common.codec import decode, encode
 from common.frames import DeskewedScan, LidarScan, Pose
 from common.geometry import inv_T, make_T, rot_z, rotation_angle_deg
 from services.lidar_odometry.degeneracy import assess_degeneracy
-from services.lidar_odometry.odometry import LidarOdometry, OdometryConfig, OdometryResult, Skip, se3_exp, se3_log
+from services.lidar_odometry.odometry import (
+    LidarOdometry,
+    OdometryConfig,
+    OdometryResult,
+    Skip,
+    se3_exp,
+    se3_log,
+)
 
 PERIOD_S = 0.1
 

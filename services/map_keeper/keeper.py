@@ -1,0 +1,225 @@
+"""The map keeper's core without Zenoh: checks clouds, folds them into the :class:`VoxelMap`, makes
+them durable through the :class:`MapStore`, evicts by radius and age, and collects the changes for
+the next ``map/update``.
+
+Order for every cloud: check → aggregate into a delta → append the delta to the log (fsync per
+policy) → apply it to the map. A crash after the append replays the delta; a cloud is acknowledged
+(``acknowledged``) only once its record is durable.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.config import PLANTS, ClassSpec
+from common.frames import DensityCloud
+from common.geometry import transform_points
+from services.map_keeper.store import T_DELTA, T_EVICT, MapStore
+from services.map_keeper.voxels import VoxelDelta, VoxelMap, VoxelView, aggregate
+
+MAX_COORD_M = 10_000.0
+
+
+class CloudRejected(ValueError):
+    """A cloud the map must not take: ``field`` and ``reason`` say why."""
+
+    def __init__(self, field: str, reason: str):
+        self.field, self.reason = field, reason
+        super().__init__(f"{field}: {reason}")
+
+
+@dataclass
+class KeeperSettings:
+    """``voxel_size_m`` (0.1 m); eviction: ``radius_m`` around the robot (horizontal, 0 = off) and
+    ``horizon_s`` since last seen (0 = off), checked every ``evict_every_s`` of cloud time;
+    ``compact_bytes``: log size that triggers a snapshot; per-observation Plants probability clipped
+    to [``p_lo``, ``p_hi``], log-odds clamped to ±``logodds_clamp``."""
+
+    voxel_size_m: float = 0.1
+    radius_m: float = 60.0
+    horizon_s: float = 0.0
+    evict_every_s: float = 1.0
+    compact_bytes: int = 128 << 20
+    p_lo: float = 0.1
+    p_hi: float = 0.9
+    logodds_clamp: float = 4.0
+    fsync: str = "always"
+    fsync_interval_s: float = 0.5
+
+    @classmethod
+    def from_options(cls, options: dict) -> KeeperSettings:
+        names = set(cls.__dataclass_fields__)
+        return cls(**{k: v for k, v in options.items() if k in names})
+
+
+@dataclass
+class KeeperCounters:
+    accepted: int = 0  # clouds applied to the map
+    acknowledged: int = 0  # clouds whose record is durable
+    points: int = 0
+    rejected: dict[str, int] = field(default_factory=dict)
+    evicted: int = 0
+    recovered_clouds: int = 0
+
+
+class MapKeeper:
+    def __init__(self, settings: KeeperSettings, classes: list[ClassSpec], data_dir: str | None = None,
+                 log: logging.Logger | None = None):
+        self.s = settings
+        self.log = log or logging.getLogger("tta.map_keeper")
+        self.class_names = [c.name for c in classes]
+        self.plants = {c.name for c in classes if c.macro == PLANTS} | {PLANTS}
+        self.counters = KeeperCounters()
+        self.map = VoxelMap(settings.voxel_size_m, len(self.class_names), settings.logodds_clamp)
+        self.store = MapStore(data_dir, settings.fsync, settings.fsync_interval_s, self.log) if data_dir else None
+        self._changed: list[np.ndarray] = []
+        self._evicted: list[np.ndarray] = []
+        self._last_evict_ns: int | None = None
+        self.latest_stamp_ns = 0
+        self.unacked = 0  # clouds applied but not yet durable (interval policy)
+        if self.store:
+            self._recover()
+
+    # recovery ---------------------------------------------------------------------------------
+    def _recover(self) -> None:
+        snap = self.store.load_snapshot()
+        if snap is not None:
+            if abs(float(snap["voxel_size_m"]) - self.s.voxel_size_m) > 1e-12:
+                self.log.warning("voxel_size_from_snapshot snapshot=%s option=%s (snapshot wins)", snap["voxel_size_m"],
+                                 self.s.voxel_size_m)
+                self.s.voxel_size_m = float(snap["voxel_size_m"])
+            self.map = VoxelMap.from_state(snap["arrays"], self.s.voxel_size_m, self.s.logodds_clamp)
+            self.class_names = list(snap["class_names"])
+        clouds = evicts = 0
+        for rec in self.store.replay():
+            if rec.kind == T_DELTA:
+                d = rec.delta()
+                self.map.apply(d)
+                self.latest_stamp_ns = max(self.latest_stamp_ns, d.stamp_ns)
+                clouds += 1
+            elif rec.kind == T_EVICT:
+                self.map.remove(rec.evicted())
+                evicts += 1
+        self.store.open_for_append()
+        self.counters.recovered_clouds = clouds
+        self.log.info("map_recovered dir=%s snapshot=%s voxels=%d log_clouds=%d log_evictions=%d torn=%d",
+                      self.store.dir, snap is not None, len(self.map), clouds, evicts, self.store.counters.torn)
+
+    # clouds -----------------------------------------------------------------------------------
+    def check(self, cloud: DensityCloud) -> np.ndarray:
+        """World points (N, 3) float64 of a cloud, or :class:`CloudRejected`."""
+        if cloud.frame_id not in ("lidar", "world"):
+            raise CloudRejected("frame_id", f"unknown frame {cloud.frame_id!r}")
+        T = cloud.T_world_lidar
+        if T is None:
+            raise CloudRejected("T_world_lidar", "no pose")
+        if not np.isfinite(T).all():
+            raise CloudRejected("T_world_lidar", "non-finite pose")
+        pts = np.asarray(cloud.points, np.float64)
+        if not np.isfinite(pts).all():
+            raise CloudRejected("points", "NaN/inf positions")
+        d = np.asarray(cloud.density_kg_m2)
+        if not np.isfinite(d).all() or (d < 0).any():
+            raise CloudRejected("density_kg_m2", "NaN/inf or negative densities")
+        if not np.isfinite(cloud.class_prob).all():
+            raise CloudRejected("class_prob", "NaN/inf probabilities")
+        world = transform_points(T, pts) if cloud.frame_id == "lidar" else pts
+        if len(world) and np.abs(world).max() > MAX_COORD_M:
+            raise CloudRejected("points", f"coordinates beyond {MAX_COORD_M:.0f} m ({np.abs(world).max():.3g} m)")
+        return world
+
+    def to_delta(self, cloud: DensityCloud, world: np.ndarray) -> VoxelDelta:
+        names = list(cloud.class_names)
+        cp = np.asarray(cloud.class_prob, np.float32)
+        plant_cols = [i for i, n in enumerate(names) if n in self.plants]
+        p_plants = cp[:, plant_cols].sum(axis=1) if plant_cols else np.zeros(len(cp), np.float32)
+        # class columns in the map's class order (by name); columns the map does not know are ignored
+        mapped = np.zeros((len(cp), len(self.class_names)), np.float32)
+        for j, n in enumerate(self.class_names):
+            if n in names:
+                mapped[:, j] = cp[:, names.index(n)]
+        return aggregate(world, cloud.density_kg_m2, p_plants, mapped, np.asarray(cloud.in_fov, bool), cloud.stamp_ns,
+                         self.map.voxel_size_m, self.s.p_lo, self.s.p_hi)
+
+    def ingest(self, cloud: DensityCloud) -> VoxelDelta:
+        """Check, log (durable per policy) and apply one cloud; raises :class:`CloudRejected`."""
+        try:
+            world = self.check(cloud)
+        except CloudRejected as e:
+            self.counters.rejected[e.field] = self.counters.rejected.get(e.field, 0) + 1
+            raise
+        delta = self.to_delta(cloud, world)
+        durable = True
+        if self.store:
+            durable = self.store.append_delta(delta)
+        self.map.apply(delta)
+        self.counters.accepted += 1
+        self.counters.points += delta.points
+        self.unacked += 1
+        if durable:
+            self._ack()
+        self._changed.append(delta.keys)
+        self.latest_stamp_ns = max(self.latest_stamp_ns, cloud.stamp_ns)
+        return delta
+
+    def _ack(self) -> None:
+        self.counters.acknowledged += self.unacked
+        self.unacked = 0
+
+    def sync(self) -> None:
+        """Make everything written durable now (interval policy tick, shutdown)."""
+        if self.store:
+            self.store.sync()
+        self._ack()
+
+    def tick(self) -> None:
+        """Periodic: fsync under the interval policy once due."""
+        if self.store and self.store.pending and self.store.policy == "interval":
+            self.store.sync()
+            self._ack()
+
+    # eviction and compaction ------------------------------------------------------------------
+    def evict(self, center_xy: np.ndarray | None, now_ns: int | None = None, force: bool = False) -> np.ndarray:
+        """Evict by radius around ``center_xy`` (world metres) and age (rate-limited unless ``force``)."""
+        now_ns = self.latest_stamp_ns if now_ns is None else now_ns
+        if not force and self._last_evict_ns is not None and now_ns - self._last_evict_ns < self.s.evict_every_s * 1e9:
+            return np.zeros(0, np.int64)
+        self._last_evict_ns = now_ns
+        gone = self.map.evict(center_xy, self.s.radius_m or None, now_ns, self.s.horizon_s or None)
+        if len(gone):
+            if self.store:
+                if self.store.append_evict(gone):
+                    self._ack()
+            self._evicted.append(gone)
+            self.counters.evicted += len(gone)
+        return gone
+
+    def maybe_compact(self, force: bool = False) -> bool:
+        if not self.store or (not force and self.store.counters.log_bytes < self.s.compact_bytes):
+            return False
+        self.store.write_snapshot(self.map.state(), self.map.voxel_size_m, self.class_names)
+        self._ack()
+        return True
+
+    # changes ----------------------------------------------------------------------------------
+    def take_changes(self) -> tuple[VoxelView, np.ndarray]:
+        """Voxels changed since the last call (current state) and keys evicted since then (minus
+        those seen again)."""
+        changed = np.unique(np.concatenate(self._changed)) if self._changed else np.zeros(0, np.int64)
+        evicted = np.unique(np.concatenate(self._evicted)) if self._evicted else np.zeros(0, np.int64)
+        self._changed, self._evicted = [], []
+        view = self.map.lookup(changed)
+        if len(evicted):
+            live = np.searchsorted(self.map.keys, evicted)
+            inside = live < len(self.map.keys)
+            present = np.zeros(len(evicted), bool)
+            present[inside] = self.map.keys[live[inside]] == evicted[inside]
+            evicted = evicted[~present]
+        return view, evicted
+
+    def close(self) -> None:
+        if self.store:
+            self.sync()
+            self.store.close()

@@ -1,0 +1,129 @@
+"""``tta run map_keeper``: ``fusion/cloud`` (lossless FIFO) + ``odom/pose`` (latest, eviction centre)
+→ ``map/update`` (MapUpdate: voxels changed since the last update, evicted voxels listed);
+queryable ``tta/<robot>/map?bbox=x0,y0,z0,x1,y1,z1`` (world metres) answers a MapUpdate of the
+voxels inside, ``tta/<robot>/map`` (or ``?full=1``) the whole map with ``full=True``.
+
+Options (``--opt key=value``): ``data_dir`` (persistence; none = memory only), ``fsync``
+(``always``/``interval``/``never``), ``fsync_interval_s``, ``voxel_size_m`` (0.1), ``radius_m`` (60,
+0 = off), ``horizon_s`` (0 = off), ``evict_every_s``, ``compact_bytes``, ``update_every`` (publish
+after every n-th cloud, default 1), ``depth`` (FIFO depth).
+
+A cloud is counted ``processed`` by the runtime only after its delta is durable under ``fsync=always``
+(``extra.acknowledged`` counts durable clouds under every policy). Rejected clouds (unknown frame, no
+pose, NaN, > 10 km) are logged once each and counted; the map is untouched by them.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from common.codec import FrameError
+from common.config import TtaConfig
+from common.frames import DensityCloud, Frame, MapUpdate, Pose
+from common.service import Input, Output, QueryError, Service
+from services.map_keeper.keeper import CloudRejected, KeeperSettings, MapKeeper
+from services.map_keeper.voxels import VoxelView, unpack_keys
+
+
+class MapKeeperService(Service):
+    name = "map_keeper"
+    tick_hz = 5.0
+
+    def __init__(self, cfg: TtaConfig, options: dict | None = None):
+        super().__init__(cfg, options)
+        o = self.options
+        self.inputs = {"cloud": Input("fusion_cloud", DensityCloud, mode="fifo", depth=int(o.get("depth", 64)),
+                                      overflow="block"),
+                       "pose": Input("odom_pose", Pose, mode="latest")}
+        self.outputs = {"update": Output("map_update", block=True)}
+        self.queryables = {"map": "map"}
+        self.settings = KeeperSettings.from_options(o)
+        self.data_dir = o.get("data_dir")
+        self.update_every = max(1, int(o.get("update_every", 1)))
+        self.keeper: MapKeeper | None = None
+        self.pose: Pose | None = None
+        self.seq = 0
+        self.query_seq = 0
+        self._since_update = 0
+
+    def setup(self) -> None:
+        self.keeper = MapKeeper(self.settings, self.cfg.classes, self.data_dir, self.log)
+        if not self.data_dir:
+            self.log.info("map_memory_only service=%s (no --opt data_dir: nothing persists)", self.name)
+
+    # frames -----------------------------------------------------------------------------------
+    def on_frame(self, input_name: str, frame: Frame) -> None:
+        if input_name == "pose":
+            self.pose = frame  # type: ignore[assignment]
+            return
+        assert isinstance(frame, DensityCloud)
+        try:
+            self.keeper.ingest(frame)
+        except CloudRejected as e:
+            raise FrameError(frame.schema_id, e.field, e.reason) from None
+        centre = (self.pose.T_world_lidar if self.pose is not None else frame.T_world_lidar)[:2, 3]
+        self.keeper.evict(centre, frame.stamp_ns)
+        self.keeper.maybe_compact()
+        self._since_update += 1
+        if self._since_update >= self.update_every:
+            self._publish_changes()
+
+    def on_tick(self) -> None:
+        self.keeper.tick()
+        if self._since_update:
+            self._publish_changes()
+
+    def _update(self, view: VoxelView, evicted_keys: np.ndarray | None, full: bool, seq: int | None = None) -> MapUpdate:
+        """A MapUpdate of ``view``; ``seq`` None = the next ``map/update`` seq (query replies get their own)."""
+        evicted = unpack_keys(evicted_keys) if evicted_keys is not None and len(evicted_keys) else np.zeros((0, 3), np.int32)
+        msg = MapUpdate(robot=self.cfg.robot, seq=self.seq if seq is None else seq, stamp_ns=int(self.keeper.latest_stamp_ns), frame_id="world",
+                        voxel_size_m=self.keeper.map.voxel_size_m, ijk=view.ijk, hits=view.hits,
+                        density_max_kg_m2=view.density_max_kg_m2, density_mean_kg_m2=view.density_mean_kg_m2,
+                        p_plants=view.p_plants, class_id=view.class_id, last_seen_ns=view.last_seen_ns,
+                        evicted_ijk=evicted, class_names=list(self.keeper.class_names),
+                        T_world_lidar=self.pose.T_world_lidar if self.pose is not None else None, full=full)
+        if seq is None:
+            self.seq += 1
+        return msg
+
+    def _publish_changes(self) -> None:
+        self._since_update = 0
+        view, evicted = self.keeper.take_changes()
+        if len(view) or len(evicted):
+            self.publish("update", self._update(view, evicted, full=False))
+
+    # queries ----------------------------------------------------------------------------------
+    def on_query(self, name: str, params: dict[str, str], payload: bytes | None) -> MapUpdate:
+        bbox = params.get("bbox")
+        if bbox is None or params.get("full") in ("1", "true"):
+            self.query_seq += 1
+            return self._update(self.keeper.map.everything(), None, full=True, seq=self.query_seq)
+        try:
+            v = np.array([float(x) for x in bbox.split(",")])
+        except ValueError:
+            raise QueryError(f"bbox={bbox!r}: expected six numbers x0,y0,z0,x1,y1,z1 (metres)") from None
+        if v.shape != (6,) or not np.isfinite(v).all() or (v[3:] < v[:3]).any():
+            raise QueryError(f"bbox={bbox!r}: expected six finite numbers x0,y0,z0,x1,y1,z1 with x0<=x1, y0<=y1, z0<=z1")
+        self.query_seq += 1
+        return self._update(self.keeper.map.in_box(v[:3], v[3:]), None, full=False, seq=self.query_seq)
+
+    def status_extra(self) -> dict[str, Any]:
+        k = self.keeper
+        if k is None:
+            return {}
+        st = k.store.counters if k.store else None
+        return {"accepted": k.counters.accepted, "acknowledged": k.counters.acknowledged, "points": k.counters.points,
+                "rejected_by_field": dict(k.counters.rejected), "voxels": len(k.map), "evicted": k.counters.evicted,
+                "bytes_per_voxel": k.map.bytes_per_voxel, "map_bytes": k.map.nbytes,
+                "recovered_clouds": k.counters.recovered_clouds, "fsync": k.s.fsync if k.store else "none",
+                "torn_records": st.torn if st else 0, "log_bytes": st.log_bytes if st else 0,
+                "compactions": st.compactions if st else 0, "data_dir": str(k.store.dir) if k.store else None}
+
+    def close(self) -> None:
+        if self.keeper is not None:
+            self.keeper.close()
+
+
+def make_service(cfg: TtaConfig, options: dict | None = None) -> MapKeeperService:
+    return MapKeeperService(cfg, options)

@@ -1,0 +1,304 @@
+"""The sparse world-frame voxel map of mass density (DESIGN §1.5), vectorised numpy, no Zenoh.
+
+Voxel ``ijk = floor(p / voxel_size_m)`` (world metres) is packed into one int64 key
+(21 bits per axis, offset 2^20: ±104 km at 0.1 m). Per voxel the map holds:
+
+- ``hits`` — points that fell in it, ever;
+- ``density_max_kg_m2`` / ``density_mean_kg_m2`` — max and mean of the points' E[d_m] (kg/m², Eq. 4);
+- ``logodds`` — the fused Plants probability: each cloud that sees the voxel with a spectrum is one
+  observation ``p_obs`` (mean p(Plants|s) of its points there, clipped to [p_lo, p_hi]) and adds
+  ``logit(p_obs)`` (:func:`logodds_update`, clamped), so one noisy view cannot flip a voxel;
+- ``class_score`` — summed class probabilities; the most likely class is the argmax;
+- ``last_seen_ns`` — stamp of the last cloud that hit it.
+
+Storage: columns indexed by slot (grown by doubling, freed slots reused) and a sorted key index
+(``keys`` int64 + ``slots`` int32) merged with ``searchsorted``/``np.insert``. One cloud becomes a
+:class:`VoxelDelta` (:func:`aggregate`: sort + ``reduceat``), which is what the store logs and what
+:meth:`VoxelMap.apply` folds in — replaying the same deltas gives the same map.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+BITS = 21
+BIAS = 1 << (BITS - 1)
+MASK = (1 << BITS) - 1
+UNKNOWN_CLASS = 255
+
+
+def pack_ijk(ijk: np.ndarray) -> np.ndarray:
+    """(N, 3) int voxel indices → (N,) int64 keys, ordered by i, then j, then k."""
+    b = np.asarray(ijk, np.int64) + BIAS
+    return (b[:, 0] << (2 * BITS)) | (b[:, 1] << BITS) | b[:, 2]
+
+
+def unpack_keys(keys: np.ndarray) -> np.ndarray:
+    """(N,) int64 keys → (N, 3) int32 voxel indices."""
+    k = np.asarray(keys, np.int64)
+    return np.stack([(k >> (2 * BITS)) & MASK, (k >> BITS) & MASK, k & MASK], axis=1).astype(np.int32) - BIAS
+
+
+def logit(p: np.ndarray) -> np.ndarray:
+    return np.log(p / (1.0 - p))
+
+
+def sigmoid(x: np.ndarray) -> np.ndarray:
+    return 1.0 / (1.0 + np.exp(-x))
+
+
+def logodds_update(L: np.ndarray, logit_obs: np.ndarray, clamp: float) -> np.ndarray:
+    """Binary Bayes filter in log-odds (occupancy-grid form, prior 0.5):
+    ``L ← clip(L + logit(p_obs), −clamp, clamp)``; ``p = sigmoid(L)``."""
+    return np.clip(L + logit_obs, -clamp, clamp)
+
+
+@dataclass
+class VoxelDelta:
+    """One cloud's contribution, per distinct voxel (sorted ``keys``): point count, max and sum of
+    density (kg/m²), number of points with a spectrum, ``logit_obs`` of the Plants observation
+    (0 where no spectrum: no information), summed class probabilities (M, C), the cloud stamp."""
+
+    keys: np.ndarray
+    count: np.ndarray
+    dmax: np.ndarray
+    dsum: np.ndarray
+    n_sem: np.ndarray
+    logit_obs: np.ndarray
+    class_sum: np.ndarray
+    stamp_ns: int
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    @property
+    def points(self) -> int:
+        return int(self.count.sum())
+
+
+def aggregate(points_world: np.ndarray, density_kg_m2: np.ndarray, p_plants: np.ndarray, class_prob: np.ndarray,
+              has_spectrum: np.ndarray, stamp_ns: int, voxel_size_m: float, p_lo: float = 0.1,
+              p_hi: float = 0.9) -> VoxelDelta:
+    """Group one cloud's points (N, 3) world metres by voxel: one sort and ``reduceat`` per column."""
+    ijk = np.floor(np.asarray(points_world, np.float64) / voxel_size_m).astype(np.int64)
+    keys = pack_ijk(ijk)
+    order = np.argsort(keys, kind="stable")
+    ks = keys[order]
+    if len(ks) == 0:
+        C = class_prob.shape[1]
+        z = np.zeros(0)
+        return VoxelDelta(ks, z.astype(np.uint32), z.astype(np.float32), z.astype(np.float32), z.astype(np.uint32),
+                          z.astype(np.float32), np.zeros((0, C), np.float32), int(stamp_ns))
+    starts = np.flatnonzero(np.concatenate([[True], ks[1:] != ks[:-1]]))
+    count = np.diff(np.append(starts, len(ks))).astype(np.uint32)
+    d = np.asarray(density_kg_m2, np.float32)[order]
+    sem = np.asarray(has_spectrum, bool)[order]
+    n_sem = np.add.reduceat(sem.astype(np.uint32), starts).astype(np.uint32)
+    psum = np.add.reduceat(np.where(sem, np.asarray(p_plants, np.float64)[order], 0.0), starts)
+    p_obs = np.clip(psum / np.maximum(n_sem, 1), p_lo, p_hi)
+    logit_obs = np.where(n_sem > 0, logit(p_obs), 0.0).astype(np.float32)
+    cp = np.asarray(class_prob, np.float32)[order] * sem[:, None]
+    return VoxelDelta(keys=ks[starts], count=count, dmax=np.maximum.reduceat(d, starts).astype(np.float32),
+                      dsum=np.add.reduceat(d.astype(np.float64), starts).astype(np.float32), n_sem=n_sem,
+                      logit_obs=logit_obs, class_sum=np.add.reduceat(cp, starts, axis=0).astype(np.float32),
+                      stamp_ns=int(stamp_ns))
+
+
+@dataclass
+class VoxelView:
+    """Voxels as the map answers them (what a MapUpdate carries)."""
+
+    ijk: np.ndarray  # (M, 3) int32
+    hits: np.ndarray  # uint32
+    density_max_kg_m2: np.ndarray  # float32
+    density_mean_kg_m2: np.ndarray  # float32
+    p_plants: np.ndarray  # float32
+    class_id: np.ndarray  # uint8, 255 = no spectrum yet
+    last_seen_ns: np.ndarray  # int64
+
+    def __len__(self) -> int:
+        return len(self.ijk)
+
+
+class VoxelMap:
+    """Sparse voxel map (module docstring). ``n_classes`` columns of class scores."""
+
+    COLUMNS = {"hits": np.uint32, "dmax": np.float32, "dmean": np.float32, "logodds": np.float32,
+               "last_seen": np.int64}
+
+    def __init__(self, voxel_size_m: float = 0.1, n_classes: int = 7, logodds_clamp: float = 4.0,
+                 capacity: int = 1 << 14):
+        self.voxel_size_m = float(voxel_size_m)
+        self.n_classes = int(n_classes)
+        self.clamp = float(logodds_clamp)
+        self.keys = np.zeros(0, np.int64)  # sorted
+        self.slots = np.zeros(0, np.int32)
+        self._cols = {k: np.zeros(capacity, t) for k, t in self.COLUMNS.items()}
+        self._cols["class_score"] = np.zeros((capacity, self.n_classes), np.float32)
+        self._free = np.zeros(0, np.int32)
+        self._used = 0  # slots [0, _used) have been handed out at least once
+
+    # sizes ------------------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    @property
+    def capacity(self) -> int:
+        return len(self._cols["hits"])
+
+    @property
+    def bytes_per_voxel(self) -> int:
+        """Bytes of one live voxel: its columns plus its index entry (key + slot)."""
+        cols = sum(np.dtype(t).itemsize for t in self.COLUMNS.values()) + 4 * self.n_classes
+        return cols + 8 + 4
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the map's arrays (allocated capacity included)."""
+        return int(sum(a.nbytes for a in self._cols.values()) + self.keys.nbytes + self.slots.nbytes + self._free.nbytes)
+
+    # slots ------------------------------------------------------------------------------------
+    def _grow(self, need: int) -> None:
+        cap = self.capacity
+        if need <= cap:
+            return
+        new_cap = max(need, 2 * cap)
+        for k, a in self._cols.items():
+            b = np.zeros((new_cap,) + a.shape[1:], a.dtype)
+            b[:cap] = a
+            self._cols[k] = b
+
+    def _alloc(self, n: int) -> np.ndarray:
+        take = min(n, len(self._free))
+        got = self._free[len(self._free) - take:]
+        self._free = self._free[: len(self._free) - take]
+        rest = n - take
+        if rest:
+            self._grow(self._used + rest)
+            got = np.concatenate([got, np.arange(self._used, self._used + rest, dtype=np.int32)])
+            self._used += rest
+        for a in self._cols.values():
+            a[got] = 0
+        return got
+
+    # updates ----------------------------------------------------------------------------------
+    def apply(self, delta: VoxelDelta) -> None:
+        """Fold one cloud's :class:`VoxelDelta` in (insert new voxels, update the others)."""
+        if len(delta) == 0:
+            return
+        u = delta.keys
+        pos = np.searchsorted(self.keys, u)
+        found = np.zeros(len(u), bool)
+        inside = pos < len(self.keys)
+        found[inside] = self.keys[pos[inside]] == u[inside]
+        slot = np.empty(len(u), np.int32)
+        slot[found] = self.slots[pos[found]]
+        new = ~found
+        if new.any():
+            new_slots = self._alloc(int(new.sum()))
+            slot[new] = new_slots
+            self.keys = np.insert(self.keys, pos[new], u[new])
+            self.slots = np.insert(self.slots, pos[new], new_slots)
+        c = self._cols
+        h_old = c["hits"][slot].astype(np.float64)
+        n = delta.count.astype(np.float64)
+        c["dmean"][slot] = ((c["dmean"][slot] * h_old + delta.dsum) / (h_old + n)).astype(np.float32)
+        c["dmax"][slot] = np.where(h_old > 0, np.maximum(c["dmax"][slot], delta.dmax), delta.dmax)
+        c["hits"][slot] = (h_old + n).astype(np.uint32)
+        c["logodds"][slot] = logodds_update(c["logodds"][slot], delta.logit_obs, self.clamp)
+        c["class_score"][slot] += delta.class_sum[:, : self.n_classes]
+        c["last_seen"][slot] = delta.stamp_ns
+
+    def remove(self, keys: np.ndarray) -> np.ndarray:
+        """Remove ``keys`` (those present); returns the keys removed."""
+        keys = np.asarray(keys, np.int64)
+        if len(keys) == 0 or len(self.keys) == 0:
+            return np.zeros(0, np.int64)
+        pos = np.searchsorted(self.keys, keys)
+        inside = pos < len(self.keys)
+        hit = np.zeros(len(keys), bool)
+        hit[inside] = self.keys[pos[inside]] == keys[inside]
+        idx = np.unique(pos[hit])
+        removed = self.keys[idx]
+        self._free = np.concatenate([self._free, self.slots[idx]])
+        keep = np.ones(len(self.keys), bool)
+        keep[idx] = False
+        self.keys, self.slots = self.keys[keep], self.slots[keep]
+        return removed
+
+    def evict(self, center_xy: np.ndarray | None, radius_m: float | None, now_ns: int | None,
+              horizon_s: float | None) -> np.ndarray:
+        """Remove the voxels farther than ``radius_m`` (horizontal, voxel centre, metres) from
+        ``center_xy`` or last seen more than ``horizon_s`` before ``now_ns``; returns their keys."""
+        if len(self.keys) == 0:
+            return np.zeros(0, np.int64)
+        bad = np.zeros(len(self.keys), bool)
+        if center_xy is not None and radius_m:
+            k = self.keys
+            x = (((k >> (2 * BITS)) & MASK) - BIAS + 0.5) * self.voxel_size_m - float(center_xy[0])
+            y = (((k >> BITS) & MASK) - BIAS + 0.5) * self.voxel_size_m - float(center_xy[1])
+            bad |= x * x + y * y > radius_m * radius_m
+        if now_ns is not None and horizon_s:
+            bad |= self._cols["last_seen"][self.slots] < now_ns - int(horizon_s * 1e9)
+        if not bad.any():
+            return np.zeros(0, np.int64)
+        removed = self.keys[bad]
+        self._free = np.concatenate([self._free, self.slots[bad]])
+        self.keys, self.slots = self.keys[~bad], self.slots[~bad]
+        return removed
+
+    # reads ------------------------------------------------------------------------------------
+    def lookup(self, keys: np.ndarray) -> VoxelView:
+        """The voxels among ``keys`` that are present, in key order."""
+        keys = np.unique(np.asarray(keys, np.int64))
+        pos = np.searchsorted(self.keys, keys)
+        inside = pos < len(self.keys)
+        hit = np.zeros(len(keys), bool)
+        hit[inside] = self.keys[pos[inside]] == keys[inside]
+        return self._view(pos[hit])
+
+    def in_box(self, lo_m: np.ndarray, hi_m: np.ndarray) -> VoxelView:
+        """Voxels whose index lies in the world box [lo_m, hi_m] (metres, inclusive of touched voxels)."""
+        lo = np.floor(np.asarray(lo_m, np.float64) / self.voxel_size_m).astype(np.int64)
+        hi = np.floor(np.asarray(hi_m, np.float64) / self.voxel_size_m).astype(np.int64)
+        lo, hi = np.clip(lo, -BIAS, BIAS - 1), np.clip(hi, -BIAS, BIAS - 1)
+        a = np.searchsorted(self.keys, pack_ijk(np.array([[lo[0], -BIAS, -BIAS]])))[0]
+        b = np.searchsorted(self.keys, pack_ijk(np.array([[hi[0], BIAS - 1, BIAS - 1]])), side="right")[0]
+        idx = np.arange(a, b)
+        ijk = unpack_keys(self.keys[a:b])
+        m = np.all((ijk >= lo) & (ijk <= hi), axis=1)
+        return self._view(idx[m])
+
+    def everything(self) -> VoxelView:
+        return self._view(np.arange(len(self.keys)))
+
+    def _view(self, idx: np.ndarray) -> VoxelView:
+        s = self.slots[idx]
+        c = self._cols
+        score = c["class_score"][s]
+        cls = np.where(score.sum(axis=1) > 0, np.argmax(score, axis=1), UNKNOWN_CLASS).astype(np.uint8)
+        return VoxelView(ijk=unpack_keys(self.keys[idx]), hits=c["hits"][s].copy(), density_max_kg_m2=c["dmax"][s].copy(),
+                         density_mean_kg_m2=c["dmean"][s].copy(), p_plants=sigmoid(c["logodds"][s]).astype(np.float32),
+                         class_id=cls, last_seen_ns=c["last_seen"][s].copy())
+
+    # snapshot ---------------------------------------------------------------------------------
+    def state(self) -> dict[str, np.ndarray]:
+        """Live voxels as compact arrays in key order (for the snapshot)."""
+        s = self.slots
+        out = {"keys": self.keys.copy()}
+        for k, a in self._cols.items():
+            out[k] = a[s]
+        return out
+
+    @classmethod
+    def from_state(cls, state: dict[str, np.ndarray], voxel_size_m: float, logodds_clamp: float = 4.0) -> VoxelMap:
+        n_classes = state["class_score"].shape[1]
+        n = len(state["keys"])
+        m = cls(voxel_size_m, n_classes, logodds_clamp, capacity=max(n, 1 << 14))
+        m.keys = np.array(state["keys"], np.int64)
+        m.slots = np.arange(n, dtype=np.int32)
+        for k in m._cols:
+            m._cols[k][:n] = state[k]
+        m._used = n
+        return m

@@ -1,0 +1,331 @@
+"""Map keeper: voxel fusion math, eviction, the durable store (log + snapshot, torn records), and the
+real `tta run map_keeper` process killed with SIGKILL mid-stream and restarted on the same data dir."""
+from __future__ import annotations
+
+import signal
+
+import numpy as np
+import pytest
+import zenoh
+from conftest import status_of, wait_service
+
+from common.codec import decode, encode
+from common.config import CLASS_NAMES, PAPER_CLASSES
+from common.frames import DensityCloud, MapUpdate
+from common.geometry import make_T
+from services.map_keeper.keeper import CloudRejected, KeeperSettings, MapKeeper
+from services.map_keeper.store import HEADER, MapStore
+from services.map_keeper.voxels import (
+    UNKNOWN_CLASS,
+    VoxelMap,
+    aggregate,
+    logit,
+    pack_ijk,
+    sigmoid,
+    unpack_keys,
+)
+
+C = len(CLASS_NAMES)
+GRASS, TRACK = CLASS_NAMES.index("Grass"), CLASS_NAMES.index("Track")
+
+
+def cloud(points, density, plants_p=None, seq=0, stamp_ns=None, frame_id="world", T=None, in_fov=None) -> DensityCloud:
+    """A DensityCloud whose class probabilities split ``plants_p`` onto Grass and the rest onto Track."""
+    pts = np.asarray(points, np.float32).reshape(-1, 3)
+    n = len(pts)
+    p = np.full(n, 0.5, np.float32) if plants_p is None else np.broadcast_to(np.float32(plants_p), (n,)).astype(np.float32)
+    cp = np.zeros((n, C), np.float32)
+    cp[:, GRASS], cp[:, TRACK] = p, 1 - p
+    return DensityCloud(robot="r1", seq=seq, stamp_ns=seq * 100_000_000 if stamp_ns is None else stamp_ns, frame_id=frame_id,
+                        points=pts, density_kg_m2=np.broadcast_to(np.float32(density), (n,)).astype(np.float32),
+                        class_prob=cp, class_names=list(CLASS_NAMES), index=np.zeros(n, np.float32),
+                        in_fov=np.ones(n, bool) if in_fov is None else np.asarray(in_fov, bool),
+                        T_world_lidar=np.eye(4) if T is None else T)
+
+
+def keeper(tmp_path=None, **kw) -> MapKeeper:
+    return MapKeeper(KeeperSettings(**kw), list(PAPER_CLASSES), str(tmp_path) if tmp_path else None)
+
+
+def one_voxel(k: MapKeeper, xyz=(0.05, 0.05, 0.05)):
+    v = k.map.lookup(pack_ijk(np.floor(np.array([xyz]) / k.map.voxel_size_m).astype(np.int64)))
+    assert len(v) == 1
+    return v
+
+
+# --- voxel math ---------------------------------------------------------------------------------
+
+
+def test_keys_round_trip_negative_and_far_indices():
+    ijk = np.array([[0, 0, 0], [-1, -2, -3], [99_999, -99_999, 500], [-(1 << 20), (1 << 20) - 1, 7]])
+    np.testing.assert_array_equal(unpack_keys(pack_ijk(ijk)), ijk)
+    assert np.all(np.diff(pack_ijk(np.array([[-1, 5, 5], [0, -5, -5], [1, 0, 0]]))) > 0)  # ordered by i first
+
+
+def test_hits_max_and_mean_density_accumulate_over_clouds():
+    k = keeper()
+    k.ingest(cloud([[0.01, 0.02, 0.03], [0.05, 0.05, 0.05]], [20.0, 2400.0][0], seq=0))
+    k.ingest(cloud([[0.09, 0.09, 0.09]], 2400.0, seq=1))
+    k.ingest(cloud([[0.02, 0.08, 0.01], [0.04, 0.04, 0.04]], 100.0, seq=2))
+    v = one_voxel(k)
+    assert v.hits[0] == 5
+    assert v.density_max_kg_m2[0] == pytest.approx(2400.0)
+    assert v.density_mean_kg_m2[0] == pytest.approx((20 + 20 + 2400 + 100 + 100) / 5, rel=1e-6)
+    assert v.last_seen_ns[0] == 200_000_000
+    assert len(k.map) == 1
+
+
+def test_plants_probability_is_fused_in_log_odds_and_one_noisy_view_does_not_flip_it():
+    k = keeper()
+    # one cloud = one observation, whatever the number of points in the voxel
+    k.ingest(cloud([[0.05, 0.05, 0.05]] * 10, 20.0, plants_p=0.8, seq=0))
+    assert one_voxel(k).p_plants[0] == pytest.approx(0.8, abs=1e-6)
+    k.ingest(cloud([[0.05, 0.05, 0.05]], 20.0, plants_p=0.8, seq=1))
+    assert one_voxel(k).p_plants[0] == pytest.approx(sigmoid(2 * logit(0.8)), abs=1e-6)
+    for s in range(2, 6):
+        k.ingest(cloud([[0.05, 0.05, 0.05]], 20.0, plants_p=0.8, seq=s))
+    assert one_voxel(k).p_plants[0] == pytest.approx(sigmoid(4.0), abs=1e-6)  # clamped at +4
+    k.ingest(cloud([[0.05, 0.05, 0.05]], 2400.0, plants_p=0.0, seq=6))  # a confident "not plants" view
+    v = one_voxel(k)
+    assert v.p_plants[0] == pytest.approx(sigmoid(4.0 + logit(0.1)), abs=1e-6)  # observation clipped to 0.1
+    assert v.p_plants[0] > 0.8 and v.class_id[0] == GRASS
+    # points without a spectrum add hits and density but no Plants evidence
+    k.ingest(cloud([[0.05, 0.05, 0.05]], 2400.0, plants_p=0.0, seq=7, in_fov=[False]))
+    assert one_voxel(k).p_plants[0] == pytest.approx(v.p_plants[0]) and one_voxel(k).hits[0] == v.hits[0] + 1
+
+
+def test_voxel_never_seen_with_a_spectrum_has_unknown_class_and_even_odds():
+    k = keeper()
+    k.ingest(cloud([[1.0, 1.0, 0.0]], 2400.0, plants_p=1.0, in_fov=[False]))
+    v = one_voxel(k, (1.0, 1.0, 0.0))
+    assert v.class_id[0] == UNKNOWN_CLASS and v.p_plants[0] == pytest.approx(0.5)
+
+
+def test_lidar_frame_clouds_are_placed_with_their_pose():
+    k = keeper()
+    T = make_T(None, [10.0, -5.0, 1.0])
+    k.ingest(cloud([[0.05, 0.05, 0.05]], 20.0, frame_id="lidar", T=T))
+    assert one_voxel(k, (10.05, -4.95, 1.05)).hits[0] == 1
+
+
+def test_bad_clouds_are_rejected_and_leave_the_map_untouched():
+    k = keeper()
+    k.ingest(cloud([[0.05, 0.05, 0.05], [1, 1, 1]], 20.0))
+    before = {n: a.copy() for n, a in k.map.state().items()}
+    good = cloud([[2.0, 2.0, 0.0]], 20.0, seq=1)
+    nan_pts = good.model_copy(update={"points": np.array([[np.nan, 0, 0]], np.float32)})
+    nan_d = good.model_copy(update={"density_kg_m2": np.array([np.nan], np.float32)})
+    far = cloud([[20_000.0, 0.0, 0.0]], 20.0, seq=1)
+    far_pose = cloud([[1.0, 0, 0]], 20.0, seq=1, frame_id="lidar", T=make_T(None, [0, 15_000.0, 0]))
+    no_pose = good.model_copy(update={"T_world_lidar": None})
+    bad_frame = good.model_copy(update={"frame_id": "camera"})
+    fields = []
+    for bad in (nan_pts, nan_d, far, far_pose, no_pose, bad_frame):
+        with pytest.raises(CloudRejected) as e:
+            k.ingest(bad)
+        fields.append(e.value.field)
+    assert fields == ["points", "density_kg_m2", "points", "points", "T_world_lidar", "frame_id"]
+    after = k.map.state()
+    for n in before:
+        np.testing.assert_array_equal(after[n], before[n])
+    assert k.counters.accepted == 1 and sum(k.counters.rejected.values()) == 6
+
+
+def test_eviction_by_radius_keeps_memory_bounded_over_a_long_drive():
+    k = keeper(radius_m=10.0, evict_every_s=0.5)
+    rng = np.random.default_rng(0)
+    sizes, caps = [], []
+    for s in range(300):  # 300 clouds, 1 m apart: 300 m of road
+        x = float(s)
+        pts = np.column_stack([x + rng.uniform(-8, 8, 2000), rng.uniform(-8, 8, 2000), rng.uniform(0, 0.3, 2000)])
+        k.ingest(cloud(pts, 20.0, seq=s))
+        k.evict(np.array([x, 0.0]), s * 100_000_000)
+        sizes.append(len(k.map))
+        caps.append(k.map.capacity)
+    assert max(sizes[150:]) < 1.3 * max(sizes[50:100])  # flat, not growing with distance
+    assert caps[-1] == caps[100], "storage grew although voxels were evicted"
+    ijk = unpack_keys(k.map.keys)
+    centres = (ijk[:, :2] + 0.5) * 0.1
+    assert np.hypot(centres[:, 0] - 299, centres[:, 1]).max() < 10.0 + 5.5  # last eviction ≤ 5 clouds ago
+    assert k.map.bytes_per_voxel <= 64 + 12
+
+
+def test_eviction_by_age_horizon():
+    k = keeper(radius_m=0.0, horizon_s=1.0, evict_every_s=0.0)
+    k.ingest(cloud([[0.0, 0.0, 0.0]], 20.0, seq=0, stamp_ns=0))
+    k.ingest(cloud([[5.0, 0.0, 0.0]], 20.0, seq=1, stamp_ns=1_500_000_000))
+    gone = k.evict(None, 1_500_000_000)
+    assert len(gone) == 1 and len(k.map) == 1
+    view, evicted = k.take_changes()
+    assert len(evicted) == 1 and len(view) == 1
+
+
+def test_box_query_returns_exactly_the_voxels_inside():
+    m = VoxelMap(0.1, C)
+    rng = np.random.default_rng(1)
+    pts = rng.uniform(-5, 5, (5000, 3))
+    m.apply(aggregate(pts, np.full(len(pts), 20.0), np.zeros(len(pts)), np.zeros((len(pts), C)), np.zeros(len(pts), bool), 0, 0.1))
+    v = m.in_box(np.array([-1.0, -2.0, 0.0]), np.array([2.0, 1.0, 3.0]))
+    centres = (v.ijk + 0.5) * 0.1
+    assert len(v) > 100 and np.all(centres >= [-1.0, -2.0, 0.0]) and np.all(centres <= [2.1, 1.1, 3.1])
+    all_c = (m.everything().ijk + 0.5) * 0.1
+    inside = np.all((np.floor(all_c / 0.1) >= np.floor(np.array([-1.0, -2.0, 0.0]) / 0.1)) &
+                    (np.floor(all_c / 0.1) <= np.floor(np.array([2.0, 1.0, 3.0]) / 0.1)), axis=1)
+    assert inside.sum() == len(v)
+
+
+# --- the store ------------------------------------------------------------------------------------
+
+
+def drive(k: MapKeeper, n: int, start: int = 0):
+    rng = np.random.default_rng(start)
+    for s in range(start, start + n):
+        pts = np.column_stack([s * 0.5 + rng.uniform(0, 3, 500), rng.uniform(0, 3, 500), rng.uniform(0, 1, 500)])
+        k.ingest(cloud(pts, rng.uniform(0, 2400), plants_p=rng.uniform(), seq=s))
+
+
+def assert_same_map(a: MapKeeper, b: MapKeeper):
+    sa, sb = a.map.state(), b.map.state()
+    for n in sa:
+        np.testing.assert_array_equal(sa[n], sb[n], err_msg=n)
+
+
+def test_log_and_snapshot_recover_the_same_map(tmp_path):
+    a = keeper(tmp_path, radius_m=5.0, evict_every_s=0.0)
+    drive(a, 10)
+    a.evict(np.array([4.0, 1.0]))
+    assert a.maybe_compact(force=True)
+    drive(a, 10, start=10)
+    a.evict(np.array([8.0, 1.0]))
+    assert a.counters.acknowledged == 20
+    b = keeper(tmp_path, radius_m=5.0)  # the first keeper was never closed: like a kill -9
+    assert b.counters.recovered_clouds == 10 and b.store.counters.torn == 0
+    assert_same_map(a, b)
+
+
+def test_torn_last_record_is_skipped_with_a_log_line_and_appends_continue(tmp_path, caplog):
+    a = keeper(tmp_path)
+    drive(a, 5)
+    log_file = a.store.log_path(a.store.gen)
+    size = log_file.stat().st_size
+    with open(log_file, "ab") as f:  # a record cut short by a crash: header says 4000 bytes, 100 follow
+        f.write(HEADER.pack(4000, 0, 1) + b"x" * 100)
+    with caplog.at_level("WARNING"):
+        b = keeper(tmp_path)
+    assert "torn_record skipped" in caplog.text and "reason=short_payload" in caplog.text
+    assert b.counters.recovered_clouds == 5 and b.store.counters.torn == 1
+    assert log_file.stat().st_size == size  # cut back to the last good record
+    assert_same_map(a, b)
+    drive(b, 2, start=5)
+    b.close()
+    c = keeper(tmp_path)
+    assert c.counters.recovered_clouds == 7 and c.store.counters.torn == 0
+
+
+def test_corrupt_record_crc_is_detected(tmp_path, caplog):
+    a = keeper(tmp_path)
+    drive(a, 3)
+    p = a.store.log_path(a.store.gen)
+    data = bytearray(p.read_bytes())
+    data[-5] ^= 0xFF  # flip a byte inside the last record
+    p.write_bytes(bytes(data))
+    with caplog.at_level("WARNING"):
+        b = keeper(tmp_path)
+    assert b.counters.recovered_clouds == 2 and "reason=crc_mismatch" in caplog.text
+
+
+def test_fsync_policies_acknowledge_only_durable_records(tmp_path):
+    k = MapKeeper(KeeperSettings(fsync="interval", fsync_interval_s=3600), list(PAPER_CLASSES), str(tmp_path / "i"))
+    drive(k, 3)
+    assert k.counters.accepted == 3 and k.counters.acknowledged < 3
+    k.tick()
+    assert k.counters.acknowledged == 3 and k.store.counters.fsyncs >= 1
+    with pytest.raises(ValueError):
+        MapStore(tmp_path / "x", fsync="sometimes")
+
+
+# --- the real process -----------------------------------------------------------------------------
+
+
+def cloud_block(seq: int, n: int = 400) -> DensityCloud:
+    """Cloud ``seq`` fills its own 1×1×0.4 m block at x = 2·seq (so each cloud's voxels are its own)."""
+    rng = np.random.default_rng(seq)
+    ijk = np.column_stack([rng.integers(0, 10, n), rng.integers(0, 10, n), rng.integers(0, 4, n)])
+    ijk = np.unique(ijk, axis=0)
+    pts = (ijk + 0.5) * 0.1 + [2.0 * seq, 0.0, 0.0]
+    return cloud(pts, 20.0 + seq, plants_p=0.7, seq=seq, stamp_ns=1_000_000_000 + seq * 100_000_000)
+
+
+def query_map(session, params: str = "", timeout: float = 5.0):
+    for r in session.get(f"tta/r1/map{params}", timeout=timeout):
+        if r.ok is not None:
+            return decode(r.ok.payload.to_bytes(), MapUpdate)
+        return r.err.payload.to_bytes().decode()
+    return None
+
+
+def test_map_keeper_crash_recovery_after_sigkill_holds_every_acknowledged_cloud(spawn, session, tmp_path):
+    data_dir = tmp_path / "map"
+    args = ("run", "map_keeper", "--opt", f"data_dir={data_dir}", "--opt", "fsync=always", "--opt", "radius_m=0")
+    proc = spawn(*args)
+    wait_service(session, "map_keeper")
+    updates = []
+    session.declare_subscriber("tta/r1/map/update", zenoh.handlers.Callback(
+        lambda s: updates.append(s.payload.to_bytes()), indirect=False))
+    pub = session.declare_publisher("tta/r1/fusion/cloud", congestion_control=zenoh.CongestionControl.BLOCK)
+    clouds = [cloud_block(s) for s in range(200)]
+    acked = 0
+    for s, c in enumerate(clouds):
+        pub.put(encode(c))
+        if s == 3:
+            pub.put(encode(cloud([[np.float32(3e4), 0, 0]], 20.0, seq=999)))  # > 10 km: rejected
+        if s >= 20 and s % 5 == 0:
+            st = status_of(session, "map_keeper", timeout=1.0)
+            acked = max(acked, st["extra"]["acknowledged"] if st else 0)
+            if acked >= 30:
+                break
+    proc.stop(signal.SIGKILL)  # mid-stream: clouds were still arriving
+    assert acked >= 30, proc.log()
+    assert updates and decode(updates[0], MapUpdate).hits.sum() > 0
+    log1 = proc.log()
+    assert "rejected service=map_keeper" in log1 and "field=points" in log1
+
+    proc2 = spawn(*args)
+    wait_service(session, "map_keeper")
+    assert proc2.wait_log("map_recovered", 10), proc2.log()
+    m = query_map(session)
+    assert isinstance(m, MapUpdate) and m.full
+    got = {tuple(x) for x in m.ijk}
+    recovered = 0
+    for c in clouds:
+        want = {tuple(x) for x in np.floor(c.points.astype(np.float64) / 0.1).astype(int)}
+        have = len(want & got)
+        assert have in (0, len(want)), f"cloud {c.seq} recovered partially: {have}/{len(want)}"
+        recovered += have == len(want)
+        if c.seq < acked:
+            assert have == len(want), f"acknowledged cloud {c.seq} lost (acked={acked})"
+    assert recovered >= acked
+    assert (m.hits == 1).all() and m.p_plants.min() > 0.69
+    st = status_of(session, "map_keeper")
+    assert st["extra"]["recovered_clouds"] == recovered and st["extra"]["voxels"] == len(m.ijk)
+
+    # a box query answers only the voxels of cloud 5 (x in [10, 11)); a malformed bbox is an error
+    box = query_map(session, "?bbox=10.0,0,0,10.99,0.99,0.39")
+    assert isinstance(box, MapUpdate) and not box.full
+    want5 = {tuple(x) for x in np.floor(clouds[5].points.astype(np.float64) / 0.1).astype(int)}
+    assert {tuple(x) for x in box.ijk} == want5
+    assert "expected six" in query_map(session, "?bbox=1,2,3")
+    assert "expected six" in query_map(session, "?bbox=a,b,c,d,e,f")
+
+    # stop cleanly, tear the log by hand, restart: the torn record is skipped with a log line
+    proc2.stop(signal.SIGTERM)
+    logs = sorted(data_dir.glob("log.*"))
+    with open(logs[-1], "ab") as f:
+        f.write(HEADER.pack(1 << 20, 0, 1) + b"torn")
+    proc3 = spawn(*args)
+    wait_service(session, "map_keeper")
+    assert proc3.wait_log("torn_record skipped", 10), proc3.log()
+    m3 = query_map(session)
+    assert {tuple(x) for x in m3.ijk} == got
+    for p in (proc, proc2, proc3):
+        assert "Traceback" not in p.log()
