@@ -111,3 +111,331 @@ def quad_grid(x_edges: np.ndarray, y_edges: np.ndarray) -> tuple[np.ndarray, np.
     b = 4 * np.arange(len(x0))[:, None]
     tri = np.concatenate([b + [0, 1, 2], b + [0, 2, 3]], axis=1).reshape(-1, 3)
     return v, tri
+
+
+# --- boards ---------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Board:
+    """A checkerboard: ``cols × rows`` inner corners, ``square_m`` squares, white margin around.
+
+    Board frame (OpenCV's): inner corner (c, r) at ``(c·square, r·square, 0)``; x along a row,
+    y down the columns, z into the board (away from a camera that sees it upright)."""
+
+    cols: int = 9
+    rows: int = 6
+    square_m: float = 0.025
+    margin_m: float = 0.02
+
+    @property
+    def spec(self) -> str:
+        return f"{self.cols}x{self.rows}@{self.square_m}"
+
+    def object_points(self) -> np.ndarray:
+        c, r = np.meshgrid(np.arange(self.cols), np.arange(self.rows))
+        return np.stack([c.ravel(), r.ravel(), np.zeros(c.size)], 1) * self.square_m
+
+    def outline(self) -> np.ndarray:
+        """(4, 3) outer corners of the board (board frame)."""
+        s, m = self.square_m, self.margin_m
+        x0, y0, x1, y1 = -s - m, -s - m, self.cols * s + m, self.rows * s + m
+        return np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0]], float)
+
+    def mesh(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """vertices, triangles, and per triangle 0 = black / 1 = white."""
+        s, m = self.square_m, self.margin_m
+        xe = np.concatenate([[-s - m], s * np.arange(-1, self.cols + 1), [self.cols * s + m]])
+        ye = np.concatenate([[-s - m], s * np.arange(-1, self.rows + 1), [self.rows * s + m]])
+        v, t = quad_grid(xe, ye)
+        a, b = np.meshgrid(np.arange(len(xe) - 1), np.arange(len(ye) - 1))
+        ring = (a == 0) | (b == 0) | (a == len(xe) - 2) | (b == len(ye) - 2)
+        white = (ring | ((a + b) % 2 == 1)).ravel()
+        return v, t, np.repeat(white.astype(int), 2)
+
+
+def parse_board(text: str, square_m: float | None = None) -> Board:
+    """``"9x6"`` (+ ``square_m``) or ``"9x6@0.025"`` -> Board."""
+    spec, _, sq = text.partition("@")
+    try:
+        cols, rows = (int(x) for x in spec.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"board {text!r}: expected COLSxROWS inner corners, e.g. 9x6 or 9x6@0.025") from None
+    sq_m = float(sq) if sq else (square_m if square_m is not None else 0.025)
+    if cols < 3 or rows < 3 or sq_m <= 0:
+        raise ValueError(f"board {text!r}: need ≥ 3×3 inner corners and a positive square size")
+    return Board(cols, rows, sq_m, margin_m=0.8 * sq_m)
+
+
+BLACK, WHITE = 0.04, 0.85  # flat reflectances of the board print
+
+
+def board_scene(board: Board, T_world_board: np.ndarray, ground: bool = True) -> MeshScene:
+    """A checkerboard at ``T_world_board`` above a dirt ground plane (z = 0)."""
+    s = MeshScene()
+    ids = np.array([s.add_object("board_black", "Other", "print_black", BLACK),
+                    s.add_object("board_white", "Other", "print_white", WHITE)])
+    v, t, white = board.mesh()
+    s.add_mesh(transform_points(T_world_board, v), t, ids[white])
+    if ground:
+        _add_ground(s)
+    return s
+
+
+def _muufl_mean(material: str, wl: np.ndarray, sample: int | None = None) -> np.ndarray:
+    w, R = load_muufl()[material]
+    r = R.mean(axis=1) if sample is None else R[:, sample % R.shape[1]]
+    return np.interp(wl, w, r)
+
+
+def _add_ground(s: MeshScene) -> None:
+    o = s.add_object("ground", "Track", "Dirt", _muufl_mean("Dirt", s.wavelengths_nm))
+    v, t = quad_grid(np.array([-30.0, 30.0]), np.array([-30.0, 30.0]))
+    s.add_mesh(v, t, np.full(len(t), o))
+
+
+@dataclass
+class Patch:
+    name: str
+    material: str
+    spectrum: np.ndarray  # (n_wl,) reflectance on WL_NM
+    centre_xy: tuple[float, float]  # board frame, m
+    size_m: float
+
+
+def target_patches(wl: np.ndarray = WL_NM, cols: int = 6, size_m: float = 0.1, gap_m: float = 0.025,
+                   validation: bool = False) -> list[Patch]:
+    """The spectral reference target: MUUFL mean spectra + flat greys (``validation``: other MUUFL
+    materials and individual samples, for an out-of-sample check)."""
+    if validation:
+        names = ["GrassClumpInSun", "DarkGreenByBuilding", "FriendshipOak", "LeavesBarkMixed", "SandInSun",
+                 "AsphaltBeachParkingLot", "SidewalkInShade", "ConcreteAndMetalSquare", "Pillar", "FriendshipOakBark",
+                 "LandHyacinth", "PsuedoGreenByBldg", "GrassByBuilding", "LiveOakLeaves", "Dirt", "RedCloth",
+                 "GreenCloth", "BlueCloth"]
+        spectra = [(n, _muufl_mean(n, wl, sample=3)) for n in names if n in load_muufl()]
+    else:
+        spectra = [(n, _muufl_mean(n, wl)) for n in TARGET_MATERIALS]
+        spectra += [(f"grey{g:.2f}", np.full(len(wl), g)) for g in TARGET_GREYS]
+    pitch = size_m + gap_m
+    return [Patch(f"p{k:02d}_{n}", n if not n.startswith("grey") else "grey", r,
+                  ((k % cols) * pitch, (k // cols) * pitch), size_m) for k, (n, r) in enumerate(spectra)]
+
+
+def target_scene(patches: list[Patch], T_world_board: np.ndarray) -> MeshScene:
+    """Patches (board frame z = 0) on a black backing 3 mm behind them, above the ground."""
+    s = MeshScene()
+    for p in patches:
+        o = s.add_object(p.name, "Other", p.material, p.spectrum)
+        h = p.size_m / 2
+        v, t = quad_grid(np.array([p.centre_xy[0] - h, p.centre_xy[0] + h]), np.array([p.centre_xy[1] - h,
+                                                                                      p.centre_xy[1] + h]))
+        s.add_mesh(transform_points(T_world_board, v), t, np.full(len(t), o))
+    xy = np.array([p.centre_xy for p in patches])
+    m = patches[0].size_m
+    back = s.add_object("target_backing", "Other", "print_black", BLACK)
+    v, t = quad_grid(np.array([xy[:, 0].min() - m, xy[:, 0].max() + m]), np.array([xy[:, 1].min() - m,
+                                                                                   xy[:, 1].max() + m]))
+    v[:, 2] = 0.003
+    s.add_mesh(transform_points(T_world_board, v), t, np.full(len(t), back))
+    _add_ground(s)
+    return s
+
+
+def patch_rois(patches: list[Patch], T_cam_board: np.ndarray, profile: CameraProfile, inner: float = 0.6) -> list[list[int]]:
+    """Pixel boxes [u0, v0, u1, v1] (inclusive, distorted band grid) inside each patch's inner part."""
+    out = []
+    for p in patches:
+        h = inner * p.size_m / 2
+        cx, cy = p.centre_xy
+        corners = np.array([[cx - h, cy - h, 0], [cx + h, cy - h, 0], [cx + h, cy + h, 0], [cx - h, cy + h, 0]])
+        uv, _, _ = project_points(corners, profile.K_array(), T_cam_board, profile.distortion_array())
+        u0, v0 = np.ceil(uv.min(0)).astype(int) + 1
+        u1, v1 = np.floor(uv.max(0)).astype(int) - 1
+        out.append([int(u0), int(v0), int(u1), int(v1)])
+    return out
+
+
+# --- LiDAR ----------------------------------------------------------------------------------------
+
+
+def xt32_directions() -> tuple[np.ndarray, np.ndarray]:
+    """Unit ray directions of one XT-32 sweep in the LiDAR frame (n, 3) float32 and their ring."""
+    el = np.radians(XT32_ELEVATIONS_DEG)
+    az = np.radians(np.arange(0.0, 360.0, XT32_AZ_STEP_DEG))
+    E, A = np.meshgrid(el, az, indexing="ij")
+    d = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], axis=-1).reshape(-1, 3)
+    ring = np.repeat(np.arange(len(el), dtype=np.uint16), len(az))
+    return d.astype(np.float32), ring
+
+
+def static_scan(scene: MeshScene, T_world_lidar: np.ndarray, rng: np.random.Generator, robot: str, seq: int,
+                stamp_ns: int) -> tuple[LidarScan, np.ndarray]:
+    """One XT-32 sweep from a standing robot (no motion), range noise ``LIDAR_RANGE_NOISE_M``;
+    also the object id each point hit."""
+    d, ring = xt32_directions()
+    dw = d @ T_world_lidar[:3, :3].T.astype(np.float32)
+    o = np.broadcast_to(T_world_lidar[:3, 3].astype(np.float32), dw.shape)
+    hit = scene.cast(np.ascontiguousarray(o), np.ascontiguousarray(dw))
+    t = hit["t_hit"]
+    keep = np.isfinite(t) & (t > 0.05) & (t < 120.0)
+    rng_m = t[keep] + rng.normal(0.0, LIDAR_RANGE_NOISE_M, keep.sum()).astype(np.float32)
+    pts = d[keep] * rng_m[:, None]
+    n_az = int(round(360.0 / XT32_AZ_STEP_DEG))
+    az_idx = np.tile(np.arange(n_az), len(XT32_ELEVATIONS_DEG))[keep]
+    scan = LidarScan(robot=robot, seq=seq, stamp_ns=stamp_ns, frame_id="lidar", points=pts.astype(np.float32),
+                     intensity=np.full(len(pts), 30.0, np.float32),
+                     point_time_s=(az_idx * (0.1 / n_az)).astype(np.float32), ring=ring[keep])
+    return scan, hit["object_id"][keep]
+
+
+# --- the scenario ---------------------------------------------------------------------------------
+
+
+def _T_cam_board(board_centre: np.ndarray, p_cam: np.ndarray, rpy_deg) -> np.ndarray:
+    R = rot_rpy(*np.radians(rpy_deg))
+    return make_T(R, p_cam - R @ board_centre)
+
+
+def _visible(points_board: np.ndarray, T_cam_board: np.ndarray, profile: CameraProfile, margin_px: float) -> bool:
+    uv, z, front = project_points(points_board, profile.K_array(), T_cam_board, profile.distortion_array())
+    h, w = profile.grid_shape
+    return bool(front.all() and (uv[:, 0] > margin_px).all() and (uv[:, 0] < w - 1 - margin_px).all()
+                and (uv[:, 1] > margin_px).all() and (uv[:, 1] < h - 1 - margin_px).all())
+
+
+def sample_board_poses(board: Board, profile: CameraProfile, rng: np.random.Generator, n: int, depth_m: tuple,
+                       tilt_deg: float, T_world_cam: np.ndarray, spread: float = 0.75) -> list[np.ndarray]:
+    """``n`` board poses T_cam_board with the whole board in view, tilted up to ``tilt_deg``,
+    centres spread over the image, above the ground."""
+    K = profile.K_array()
+    h, w = profile.grid_shape
+    centre = np.array([(board.cols - 1) * board.square_m / 2, (board.rows - 1) * board.square_m / 2, 0.0])
+    out: list[np.ndarray] = []
+    tries = 0
+    while len(out) < n:
+        tries += 1
+        if tries > 200 * n:
+            raise ValueError(f"cannot place board {board.spec} in view at {depth_m} m; check the profile")
+        z = rng.uniform(*depth_m)
+        u = K[0, 2] + rng.uniform(-0.5, 0.5) * spread * w
+        v = K[1, 2] + rng.uniform(-0.5, 0.5) * spread * h
+        p = np.array([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z])
+        rpy = rng.uniform(-tilt_deg, tilt_deg, 3) * np.array([1.0, 1.0, 0.35])
+        T = _T_cam_board(centre, p, rpy)
+        if not _visible(board.outline(), T, profile, 2.0):
+            continue
+        if (transform_points(T_world_cam @ T, board.outline())[:, 2] < 0.05).any():
+            continue
+        out.append(T)
+    return out
+
+
+def _seqs(a: int, b: int) -> str:
+    return ",".join(str(k) for k in range(a, b))
+
+
+def write_calibration(out: str | Path, profile: CameraProfile | None = None, seed: int = 7, robot: str = "r1",
+                      n_intrinsic: int = 16, n_extrinsic: int = 10, n_spectral: int = 5, n_validation: int = 3,
+                      intrinsic_board: Board = Board(9, 6, 0.025, 0.02),
+                      extrinsic_board: Board = Board(7, 5, 0.1, 0.06), progress=None) -> dict:
+    """Write the calibration recording and its truth files; returns a summary dict."""
+    from replay.recording import RecordingWriter
+    from replay.sim.camera import ideal_M, render_camera_frames, sensor_responses, true_band_reflectance
+
+    out = Path(out)
+    profile = profile or default_profile()
+    rng = np.random.default_rng(seed)
+    keys = Keys(robot)
+    T_world_lidar = make_T(None, (0.0, 0.0, LIDAR_HEIGHT_M))
+    T_world_cam = T_world_lidar @ inv_T(profile.T_array())
+    wl = WL_NM
+    library = [np.interp(wl, w, R[:, k]) for w, R in load_muufl().values() for k in range(R.shape[1])]
+    library += [np.full(len(wl), g) for g in np.linspace(0.02, 0.95, 12)]
+    M_true = ideal_M(profile, wl, np.stack(library))
+    truth_profile = profile.updated(M=M_true, notes=f"truth of the calibration scenario, seed {seed}: ideal M "
+                                                    "(least squares over all MUUFL spectra under the true responses)")
+    views: list[dict] = []
+    seq, stamp = 0, 1_000_000_000
+    dt = 100_000_000
+    ticker = progress or (lambda *_: None)
+
+    with RecordingWriter(out, metadata=None) as rec:
+        def emit_camera(scene, kind: str, T_cam_board, **kw) -> None:
+            nonlocal seq, stamp
+            frames = render_camera_frames(scene, T_world_lidar, profile, rng, robot, seq, stamp, **kw)
+            for topic, fr in frames:
+                rec.write(keys.topic(topic), fr)
+            views.append({"seq": seq, "stamp_ns": stamp, "kind": kind,
+                          "T_cam_board": None if T_cam_board is None else np.asarray(T_cam_board).tolist(),
+                          "exposure_s": frames[0][1].exposure_s})
+            ticker(kind, seq)
+            seq += 1
+            stamp += dt
+
+        s0 = seq
+        for T in sample_board_poses(intrinsic_board, profile, rng, n_intrinsic, (0.32, 0.6), 35.0, T_world_cam):
+            emit_camera(board_scene(intrinsic_board, T_world_cam @ T), "intrinsics", T, rays_per_cell=3)
+        s1 = seq
+        for T in sample_board_poses(extrinsic_board, profile, rng, n_extrinsic, (2.0, 3.6), 30.0, T_world_cam, 0.5):
+            scene = board_scene(extrinsic_board, T_world_cam @ T)
+            scan, obj = static_scan(scene, T_world_lidar, rng, robot, seq, stamp)
+            rec.write(keys.topic("lidar_scan"), scan)
+            emit_camera(scene, "extrinsics", T, rays_per_cell=3)
+            views[-1]["lidar_board_points"] = int(np.isin(obj, (0, 1)).sum())
+        s2 = seq
+        patches = target_patches(wl)
+        centre = np.array([p.centre_xy for p in patches]).mean(0)
+        T_target = _T_cam_board(np.array([*centre, 0.0]), np.array([0.0, 0.0, 1.3]), (4.0, -6.0, 1.0))
+        tscene = target_scene(patches, T_world_cam @ T_target)
+        for k in range(n_spectral):
+            emit_camera(tscene, "spectral", T_target, exposure_s=profile.exposure_ref_s * (0.75 + 0.125 * (k % 5)))
+        s3 = seq
+        vpatches = target_patches(wl, validation=True)
+        vcentre = np.array([p.centre_xy for p in vpatches]).mean(0)
+        T_val = _T_cam_board(np.array([*vcentre, 0.0]), np.array([0.05, 0.02, 1.4]), (-3.0, 8.0, -1.0))
+        vscene = target_scene(vpatches, T_world_cam @ T_val)
+        for _ in range(n_validation):
+            emit_camera(vscene, "validation", T_val)
+        s4 = seq
+
+        def patch_table(ps, T):
+            r = true_band_reflectance(profile, wl, np.stack([p.spectrum for p in ps]))
+            return [{"name": p.name, "material": p.material, "reflectance": r[k].round(6).tolist(), "roi": roi,
+                     "spectrum": p.spectrum.round(5).tolist()} for k, (p, roi) in enumerate(zip(ps, patch_rois(ps, T, profile),
+                                                                                                strict=True))]
+
+        target = {"camera": profile.camera, "wavelengths_nm": wl.tolist(), "band_centres_nm": profile.centres_nm().tolist(),
+                  "band_fwhm_nm": profile.fwhm_array().tolist(), "roi_grid": "distorted band grid, [u0, v0, u1, v1] inclusive",
+                  "frames": _seqs(s2, s3), "patches": patch_table(patches, T_target),
+                  "validation_frames": _seqs(s3, s4), "validation": patch_table(vpatches, T_val)}
+        truth = {"scenario": "calibration", "seed": seed, "profile": truth_profile.model_dump(mode="json"),
+                 "M_true": M_true.tolist(), "responses_wavelengths_nm": wl.tolist(),
+                 "responses": sensor_responses(profile, wl).round(8).tolist(),
+                 "T_world_lidar": T_world_lidar.tolist(), "views": views,
+                 "boards": {"intrinsics": intrinsic_board.spec, "extrinsics": extrinsic_board.spec},
+                 "lidar_range_noise_m": LIDAR_RANGE_NOISE_M}
+        rec.write(keys.topic("truth_scene"), SceneDescription(robot=robot, seq=0, stamp_ns=stamp, frame_id="world",
+                                                              json_text=json.dumps(truth)))
+        rec.add_metadata("calibration", {"intrinsics": _seqs(s0, s1), "extrinsics": _seqs(s1, s2),
+                                         "spectral": _seqs(s2, s3), "validation": _seqs(s3, s4),
+                                         "board_intrinsics": intrinsic_board.spec,
+                                         "board_extrinsics": extrinsic_board.spec, "camera": profile.camera})
+    truth_toml = truth_profile.to_toml(out.with_name(out.stem + "_truth.toml"))
+    target_json = out.with_name(out.stem + "_target.json")
+    target_json.write_text(json.dumps(target))
+    return {"recording": str(out), "truth": str(truth_toml), "target": str(target_json), "frames": seq,
+            "views": {"intrinsics": s1 - s0, "extrinsics": s2 - s1, "spectral": s3 - s2, "validation": s4 - s3},
+            "lidar_board_points": [v.get("lidar_board_points") for v in views if v["kind"] == "extrinsics"]}
+
+
+def read_truth(recording: str | Path) -> dict:
+    """The truth JSON of a calibration recording."""
+    from replay.recording import read_recording
+
+    for m in read_recording(recording):
+        if m.schema_id == SceneDescription.schema_id:
+            return json.loads(m.frame(SceneDescription).json_text)
+    raise ValueError(f"{recording}: no truth/scene frame (not a calibration recording?)")
+
+
+__all__ = ["Board", "MeshScene", "write_calibration", "read_truth", "parse_board", "static_scan", "asdict"]

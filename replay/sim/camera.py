@@ -31,8 +31,8 @@ from common.camera import PAN, WHITE_FRACTION, CameraProfile
 from common.frames import CameraRaw, RgbImage
 from common.geometry import inv_T
 
-CROSSTALK = 0.07  # fraction of each band's response leaking into each neighbour band's filter
-LEAK = 0.03  # broad out-of-band leak (fraction of a 500–900 nm flat response)
+CROSSTALK = 0.10  # fraction of each band's response leaking into each neighbour band's filter
+LEAK = 0.05  # broad out-of-band leak (fraction of a 500–900 nm flat response)
 FULL_WELL_E = 10_000.0
 READ_NOISE_DN = 2.0
 RGB_CENTRES_NM, RGB_FWHM_NM = (605.0, 545.0, 465.0), (70.0, 70.0, 55.0)
