@@ -22,6 +22,7 @@ BENCHES: dict[str, str] = {
     "map": "services.map_keeper.bench",
     "paths": "services.path_scorer.bench",
     "pipeline": "deploy.bench_pipeline",
+    "recording": "replay.bench",
 }
 
 

@@ -20,6 +20,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seconds", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--messages", type=int, default=None, help="stop after writing this many messages")
     p.add_argument("--depth", type=int, default=1024, help="queue bound in samples (default 1024)")
+    p.add_argument("--overflow", choices=("drop", "block"), default="drop",
+                   help="full queue: drop and count (default) or block (back-pressure on BLOCK publishers such as "
+                        "tta replay --rate max)")
     p.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd")
 
 
@@ -44,7 +47,7 @@ def main(args: argparse.Namespace) -> int:
     session = open_session(cfg.zenoh)
     try:
         rec = Recorder(session, args.out, keys, depth=args.depth, max_messages=args.messages,
-                       compression=args.compression)
+                       compression=args.compression, overflow=args.overflow)
         rec.start()
         deadline = time.monotonic() + args.seconds if args.seconds else None
         while not stop.is_set() and not rec.done.is_set():

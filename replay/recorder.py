@@ -56,11 +56,18 @@ class Recorder:
 
     ``depth``: samples the queue holds before dropping; ``max_queue_bytes``: the same bound in bytes;
     ``max_messages``: stop by itself after writing that many (``done`` is set).
+    ``overflow``: ``"drop"`` (count and drop when full) or ``"block"`` (hold the Zenoh callback until
+    there is room: back-pressure reaches publishers that use ``CongestionControl.BLOCK``, e.g.
+    ``tta replay --rate max``; DROP publishers then lose samples in the transport instead).
     """
 
     def __init__(self, session: zenoh.Session, path: str | os.PathLike, keys: Iterable[str] = ("tta/r1/**",),
                  depth: int = 1024, max_queue_bytes: int = 512 << 20, max_messages: int | None = None,
-                 compression: str = "zstd", chunk_size: int = 1 << 20, metadata: dict[str, str] | None = None):
+                 compression: str = "zstd", chunk_size: int = 1 << 20, metadata: dict[str, str] | None = None,
+                 overflow: str = "drop"):
+        if overflow not in ("drop", "block"):
+            raise ValueError(f"overflow {overflow!r}: expected 'drop' or 'block'")
+        self.overflow = overflow
         self.session = session
         self.keys = list(keys)
         for k in self.keys:
@@ -95,7 +102,9 @@ class Recorder:
                 self.stats.received += 1
                 if self._stopping:
                     return
-                if len(self._q) >= self.depth or self._q_bytes + len(item[1]) > self.max_queue_bytes:
+                while self.overflow == "block" and self._full(len(item[1])) and not self._stopping:
+                    self._cond.wait(0.1)
+                if self._full(len(item[1])) or self._stopping:
                     self.stats.dropped += 1
                     if self.stats.dropped == 1 or self.stats.dropped % 100 == 0:
                         log.warning("dropped key=%s reason=queue_full depth=%d total=%d", item[0], self.depth,
@@ -104,9 +113,12 @@ class Recorder:
                 self._q.append(item)
                 self._q_bytes += len(item[1])
                 self.stats.queue_max = max(self.stats.queue_max, len(self._q))
-                self._cond.notify()
+                self._cond.notify_all()
         except Exception as e:  # never raise into Zenoh
             log.error("callback_failed error=%r", e)
+
+    def _full(self, nbytes: int) -> bool:
+        return len(self._q) >= self.depth or (bool(self._q) and self._q_bytes + nbytes > self.max_queue_bytes)
 
     def _drain(self) -> None:
         while True:
@@ -117,6 +129,7 @@ class Recorder:
                     return
                 key, data, recv_ns = self._q.popleft()
                 self._q_bytes -= len(data)
+                self._cond.notify_all()
             self._write(key, data, recv_ns)
 
     def _write(self, key: str, data: bytes, recv_ns: int) -> None:

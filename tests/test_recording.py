@@ -196,6 +196,22 @@ def test_recorder_accounts_for_every_sample_with_a_tiny_queue(session, tmp_path)
     assert len(seqs) == stats.total and seqs == sorted(seqs)
 
 
+def test_recorder_in_block_mode_loses_nothing_behind_a_block_publisher(session, tmp_path):
+    out = tmp_path / "b.mcap"
+    rec = Recorder(session, out, ["tta/r1/lidar/scan"], depth=2, overflow="block").start()
+    pub = session.declare_publisher("tta/r1/lidar/scan", congestion_control=zenoh.CongestionControl.BLOCK)
+    try:
+        wait_matched(pub)
+        for i in range(60):
+            pub.put(encode(scan(i, n=20_000)))
+        assert wait_for(lambda: rec.stats.total == 60, 20), rec.stats
+    finally:
+        pub.undeclare()
+        stats = rec.stop()
+    assert stats.dropped == 0 and stats.queue_max <= 2
+    assert [decode(m.data).seq for m in read_recording(out)] == list(range(60))
+
+
 @pytest.mark.parametrize("args,text", [
     (["replay", "/nonexistent/x.mcap"], "does not exist"),
     (["replay", "{junk}", "--rate", "max"], "not an MCAP recording"),
