@@ -100,7 +100,25 @@ def run_metrics(ds, reference: np.ndarray, repeat: int, time_points: int | None)
                   "fp_rate_by_class": fp_by_class(pred, ds.labels, ds.classes, plant_names),
                   "blue": "rgb" if ds.rgb is not None else "surrogate band"}
         print(f"  {m:<6} done ({ms:.1f} ms)", flush=True)
+    out["ndvi"].update(_ndvi_planar(spec_t, ds.wavelengths_nm, repeat))
     return out
+
+
+def _ndvi_planar(spec: np.ndarray, wavelengths_nm: np.ndarray, repeat: int) -> dict:
+    """NDVI + Otsu with the two bands as contiguous planes (the layout of demosaicked band images),
+    and the time of one read of the interleaved (N, B) array: the floor for any metric in that layout."""
+    from services.fusion.indices import NIR_NM, RED_NM, band_index, ndvi
+    from services.fusion.otsu import otsu_threshold
+
+    nir = np.ascontiguousarray(spec[:, band_index(wavelengths_nm, NIR_NM)])
+    red = np.ascontiguousarray(spec[:, band_index(wavelengths_nm, RED_NM)])
+
+    def run():
+        v = ndvi(nir, red)
+        return v > otsu_threshold(v, value_range=(-1.0, 1.0))
+    ms, _ = _best_ms(run, repeat)
+    read_ms, _ = _best_ms(lambda: spec.sum(dtype=np.float32), repeat)
+    return {"ms_planar_bands": ms, "ms_read_interleaved_array": read_ms}
 
 
 def run_model(name: str, model, ds, time_points: int | None, extra: dict) -> dict:

@@ -20,6 +20,7 @@ import numpy as np
 from services.fusion.distances import bray_curtis, euclidean, spectral_angle
 
 RED_NM, NIR_NM, GREEN_NM = 650.0, 810.0, 550.0
+CHUNK_ROWS = 32768
 
 #: the paper's short names, in Table I order
 METRICS: tuple[str, ...] = ("ndvi", "mgrvi", "gli", "mpri", "rgbvi", "exg", "exr", "exgr", "veg", "evi",
@@ -171,6 +172,14 @@ def compute_metric(name: str, spectra: np.ndarray, wavelengths_nm: np.ndarray, *
     if rgb is not None and rgb.shape != (spectra.shape[0], 3):
         raise ValueError(f"rgb: expected ({spectra.shape[0]}, 3), got {rgb.shape}")
     p = pick or BandPick.for_wavelengths(wavelengths_nm, blue_nm)
+    n = spectra.shape[0]
+    if name not in DISTANCE_METRICS and n > 2 * CHUNK_ROWS:
+        # row chunks that stay in cache: the (N, B) rows are read once, temporaries stay small
+        out = np.empty(n, np.float32)
+        for a in range(0, n, CHUNK_ROWS):
+            out[a:a + CHUNK_ROWS] = compute_metric(name, spectra[a:a + CHUNK_ROWS], wavelengths_nm, pick=p,
+                                                   rgb=None if rgb is None else rgb[a:a + CHUNK_ROWS])
+        return out
     if name in DISTANCE_METRICS:
         if reference is None:
             raise ValueError(f"metric {name} needs a Plants reference profile (reference=)")
