@@ -179,6 +179,21 @@ def test_player_filters_keys_and_remaps_the_robot(session, tmp_path):
     assert remap_payload(b"\xc1", "r2") is None
 
 
+def test_player_loops_until_max_passes_or_stop(session, tmp_path):
+    import threading
+
+    f = tmp_path / "l.mcap"
+    write_file(f, frames(3))
+    stats = play(session, f, rate="max", loop=True, max_passes=3, progress=False, wait_matched_s=0)
+    assert stats.passes == 3 and stats.sent == {"tta/r1/lidar/scan": 9, "tta/r1/truth/pose": 9}
+    stop = threading.Event()
+    threading.Timer(0.3, stop.set).start()
+    t0 = time.monotonic()
+    stats = play(session, f, rate=1.0, loop=True, progress=False, wait_matched_s=0, stop=stop)
+    assert stats.stopped_early and time.monotonic() - t0 < 2.0
+    assert stats.passes >= 2  # 0.1 s of recording per pass
+
+
 def test_recorder_accounts_for_every_sample_with_a_tiny_queue(session, tmp_path):
     out = tmp_path / "q.mcap"
     rec = Recorder(session, out, ["tta/r1/lidar/scan"], depth=2).start()
