@@ -268,7 +268,7 @@ def main(args: argparse.Namespace) -> int:
             "held_out": (ds.meta or {}).get("split") != "train"}
     methods["gmm"] = run_model("gmm", model, ds, time_points, held)
     if args.fit:
-        train = build_muufl_set(min(ds.labels.size, 200_000), seed=args.seed + 1000, split="train")
+        train = build_muufl_set(400_000, seed=args.seed + 1000, split="train")
         fitted = GaussianClassModel.fit(train.spectra, train.wavelengths_nm, train.labels, train.classes,
                                         groups=train.material, group_names=train.material_names, mixed=train.mixed,
                                         class_weights=DEFAULT_WEIGHTS)

@@ -191,14 +191,14 @@ class GaussianClassModel:
     @classmethod
     def fit(cls, spectra: np.ndarray, wavelengths_nm: np.ndarray, labels: np.ndarray, class_names: list[str],
             groups: np.ndarray | None = None, group_names: list[str] | None = None, mixed: np.ndarray | None = None,
-            mixed_groups: int = 8, priors: str = "training", class_weights: dict[str, float] | None = None,
+            mixed_groups: int = 16, priors: str = "training", class_weights: dict[str, float] | None = None,
             shrinkage: float = 0.05, floor: float = 1e-3, max_groups: int = 4, seed: int = 0,
             fwhm_nm: np.ndarray | None = None, provenance: dict | None = None) -> GaussianClassModel:
         """Fit one Gaussian per (class, group) — groups are materials when the set names them, else
         k-means clusters (≤ ``max_groups`` per class); points flagged ``mixed`` (boundary pixels) get
         their own k-means components per class (≤ ``mixed_groups``) so pure materials stay tight.
         ``priors``: ``uniform`` (Eq. 4 as written) or ``training`` (class frequencies), times
-        ``class_weights`` — the Bayes decision under an asymmetric cost, e.g. ``{"Pedestrian": 30}``:
+        ``class_weights`` — the Bayes decision under an asymmetric cost, e.g. ``{"Pedestrian": 60}``:
         taking a person for a plant costs far more than the reverse. Covariances are shrunk towards their diagonal
         (``shrinkage``) and floored (``floor``·I, standardised units) so a small group stays invertible."""
         feats, ok = spectral_features(spectra, wavelengths_nm)

@@ -1,6 +1,6 @@
 """Fit the class likelihoods p(s|c) on a labelled spectral set and write them as TOML.
 
-    tta fit-classes DATA.npz --out classes.toml [--priors training|uniform] [--weight Pedestrian=30]
+    tta fit-classes DATA.npz --out classes.toml [--priors training|uniform] [--weight Pedestrian=60]
 
 DATA.npz is a labelled set (DESIGN §4: spectra, wavelengths_nm, labels, classes; optional material
 and mixed arrays as written by ``tta bench segmentation --build-muufl``). Each class becomes a
@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-DEFAULT_WEIGHTS = {"Pedestrian": 30.0}
+DEFAULT_WEIGHTS = {"Pedestrian": 60.0}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -26,8 +26,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--priors", choices=("training", "uniform"), default="training",
                    help="class priors: training frequencies (default) or uniform (Eq. 4 as written)")
     p.add_argument("--weight", action="append", default=None, metavar="CLASS=W",
-                   help="prior weight of a class (asymmetric cost; default Pedestrian=30; 'none' for none)")
-    p.add_argument("--mixed-groups", type=int, default=8, help="k-means components per class for mixed pixels")
+                   help="prior weight of a class (asymmetric cost; default Pedestrian=60; 'none' for none)")
+    p.add_argument("--mixed-groups", type=int, default=16, help="k-means components per class for mixed pixels")
     p.add_argument("--shrinkage", type=float, default=0.05, help="covariance shrinkage towards its diagonal")
 
 
@@ -46,7 +46,7 @@ def parse_weights(items: list[str] | None) -> dict[str, float]:
 
 
 def fit_file(data: str | Path, priors: str = "training", weights: dict[str, float] | None = None,
-             mixed_groups: int = 8, shrinkage: float = 0.05):
+             mixed_groups: int = 16, shrinkage: float = 0.05):
     from common.config import CLASS_NAMES, PAPER_CLASSES, PLANTS
     from services.fusion.classes import GaussianClassModel, now_utc
     from services.fusion.indices import METRICS, PLANTS_HIGH, compute_metric

@@ -45,11 +45,10 @@ def camera_bands() -> tuple[np.ndarray, np.ndarray]:
         from common.camera import default_profile  # written by the camera calibration work
 
         prof = default_profile()
-        c = getattr(prof, "centres_nm", None) or getattr(prof, "band_centres_nm", None)
-        f = getattr(prof, "fwhm_nm", None) or getattr(prof, "band_fwhm_nm", None)
-        if c is not None and f is not None and len(c) == len(f) and len(c) > 0:
-            return np.asarray(c, np.float32), np.asarray(f, np.float32)
-    except Exception:
+        c, f = np.asarray(prof.centres_nm(), np.float32), np.asarray(prof.fwhm_array(), np.float32)
+        if c.ndim == 1 and c.shape == f.shape and c.size > 0:
+            return c, f
+    except (ImportError, AttributeError, TypeError, ValueError):
         pass
     return np.asarray(CMS_V_CENTRES_NM, np.float32), np.asarray(CMS_V_FWHM_NM, np.float32)
 
