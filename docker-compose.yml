@@ -61,7 +61,7 @@ services:
 
   map_keeper:
     <<: *tta
-    command: ["run", "map_keeper"]
+    command: ["run", "map_keeper", "--opt", "data_dir=/var/lib/tta/map"]
     volumes:
       - ./deploy/tta.toml:/opt/tta/deploy/tta.toml:ro
       - ./deploy/zenoh:/opt/tta/deploy/zenoh:ro

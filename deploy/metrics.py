@@ -1,0 +1,179 @@
+"""What the demo and the pipeline benchmark measure, as pure functions over frames and arrays.
+
+- :func:`percentiles` — latency p50/p95/p99 (ms).
+- :func:`segmentation_scores` — Plants vs ¬Plants (DESIGN §1.3 macro-classes) of the fused clouds
+  against the scenario's ``truth/labels``: IoU, F1, precision, recall, accuracy on the points that got
+  a spectrum (``in_fov``). Cloud points are paired with the labelled raw scan points by index when
+  the counts agree, else by nearest neighbour in the LiDAR frame (the odometry range-filters and
+  deskews; deskewing moves points by at most the motion during one sweep).
+- :func:`odometry_drift` — translational drift (% of the distance driven) and ATE RMSE (m) of
+  ``odom/pose`` against ``truth/pose``, paired by ``stamp_ns``, after aligning the first poses.
+- :func:`grid_error` — mean absolute error (kg/m²) of the published grid's density against
+  ``truth/grid`` on the cells the grid has observed (``known`` layer > 0.5 when present).
+- :func:`path_summary` — alpha per candidate and the chosen path of the last ``paths/scores``.
+"""
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+
+import numpy as np
+
+from common.config import PAPER_CLASSES, PLANTS
+from common.frames import DensityCloud, Grid, LidarScan, PathScores, PointLabels, Pose
+from common.geometry import inv_T, transform_points
+
+PLANT_NAMES = frozenset(c.name for c in PAPER_CLASSES if c.macro == PLANTS)
+
+
+def percentiles(values_ms: Iterable[float]) -> dict[str, float | int | None]:
+    """p50/p95/p99/max (ms) and the count; None values when there is nothing to measure."""
+    v = np.asarray(list(values_ms), np.float64)
+    v = v[np.isfinite(v)]
+    if not v.size:
+        return {"p50": None, "p95": None, "p99": None, "max": None, "n": 0}
+    p = np.percentile(v, [50, 95, 99])
+    return {"p50": round(float(p[0]), 2), "p95": round(float(p[1]), 2), "p99": round(float(p[2]), 2),
+            "max": round(float(v.max()), 2), "n": int(v.size)}
+
+
+def binary_scores(pred: np.ndarray, truth: np.ndarray) -> dict[str, float | int]:
+    """IoU, F1, precision, recall, accuracy of boolean ``pred`` against boolean ``truth`` (positive = Plants)."""
+    pred, truth = np.asarray(pred, bool), np.asarray(truth, bool)
+    return scores_from_counts(int(np.count_nonzero(pred & truth)), int(np.count_nonzero(pred & ~truth)),
+                              int(np.count_nonzero(~pred & truth)), int(np.count_nonzero(~pred & ~truth)))
+
+
+def scores_from_counts(tp: int, fp: int, fn: int, tn: int) -> dict[str, float | int]:
+    """IoU = tp/(tp+fp+fn), F1 = 2tp/(2tp+fp+fn), precision, recall, accuracy (None where undefined)."""
+
+    def ratio(a: int, b: int) -> float | None:
+        return round(a / b, 4) if b else None
+
+    prec, rec = ratio(tp, tp + fp), ratio(tp, tp + fn)
+    return {"iou": ratio(tp, tp + fp + fn), "f1": ratio(2 * tp, 2 * tp + fp + fn), "precision": prec, "recall": rec,
+            "accuracy": ratio(tp + tn, tp + tn + fp + fn), "points": tp + tn + fp + fn, "tp": tp, "fp": fp, "fn": fn,
+            "tn": tn}
+
+
+def cloud_plants(cloud: DensityCloud) -> np.ndarray:
+    """p(Plants | s) > 0.5 per point: the sum of the Plants classes' probabilities."""
+    cols = [i for i, n in enumerate(cloud.class_names) if n in PLANT_NAMES]
+    if not cols:
+        return np.zeros(cloud.points.shape[0], bool)
+    return cloud.class_prob[:, cols].sum(axis=1) > 0.5
+
+
+def match_cloud_to_scan(cloud: DensityCloud, scan_points_lidar: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Index of the raw scan point for every cloud point, and the pairing distance (m)."""
+    pts = cloud.points.astype(np.float64)
+    if cloud.frame_id == "world":
+        pts = transform_points(inv_T(cloud.T_world_lidar), pts)
+    if pts.shape[0] == scan_points_lidar.shape[0]:
+        d = np.linalg.norm(pts - scan_points_lidar, axis=1)
+        if np.median(d) < 0.5:
+            return np.arange(pts.shape[0]), d
+    from scipy.spatial import cKDTree
+
+    d, idx = cKDTree(scan_points_lidar).query(pts, k=1, workers=1)
+    return idx.astype(np.int64), d
+
+
+class SegmentationScores:
+    """Plants vs ¬Plants scores accumulated cloud by cloud (clouds are large: none is kept)."""
+
+    def __init__(self, max_pair_m: float = 0.3):
+        self.max_pair_m = max_pair_m
+        self.tp = self.fp = self.fn = self.tn = 0
+        self.scans = 0
+        self.pair_d: list[float] = []
+
+    def add(self, cloud: DensityCloud, labels: PointLabels, scan: LidarScan) -> None:
+        idx, d = match_cloud_to_scan(cloud, scan.points.astype(np.float64))
+        ok = cloud.in_fov & (d <= self.max_pair_m)
+        plant_label = np.isin(np.asarray(labels.class_names), list(PLANT_NAMES))
+        truth = plant_label[labels.labels[idx[ok]]]
+        pred = cloud_plants(cloud)[ok]
+        self.tp += int(np.count_nonzero(pred & truth))
+        self.fp += int(np.count_nonzero(pred & ~truth))
+        self.fn += int(np.count_nonzero(~pred & truth))
+        self.tn += int(np.count_nonzero(~pred & ~truth))
+        if cloud.in_fov.any():
+            self.pair_d.append(float(np.median(d[cloud.in_fov])))
+        self.scans += 1
+
+    def result(self) -> dict:
+        if not self.scans:
+            return {"iou": None, "f1": None, "scans": 0, "reason": "no fused cloud matched a labelled scan"}
+        out = scores_from_counts(self.tp, self.fp, self.fn, self.tn)
+        out.update(scans=self.scans,
+                   pair_distance_m_median=round(float(np.median(self.pair_d)), 4) if self.pair_d else None)
+        return out
+
+
+def segmentation_scores(clouds: Iterable[DensityCloud], labels: dict[int, PointLabels],
+                        scans: dict[int, LidarScan], max_pair_m: float = 0.3) -> dict:
+    """Plants vs ¬Plants scores over every cloud whose scan has truth labels (see the module doc)."""
+    acc = SegmentationScores(max_pair_m)
+    for c in clouds:
+        lab, scan = labels.get(c.scan_seq), scans.get(c.scan_seq)
+        if lab is not None and scan is not None:
+            acc.add(c, lab, scan)
+    return acc.result()
+
+
+def odometry_drift(estimated: Sequence[Pose], truth: Sequence[Pose]) -> dict:
+    """Drift (% of distance driven, end point) and ATE RMSE (m) after aligning the first common pose."""
+    t_by_stamp = {p.stamp_ns: p.T_world_lidar for p in truth}
+    pairs = [(p.T_world_lidar, t_by_stamp[p.stamp_ns]) for p in sorted(estimated, key=lambda p: p.stamp_ns)
+             if p.stamp_ns in t_by_stamp]
+    if len(pairs) < 2:
+        return {"drift_pct": None, "poses": len(pairs), "reason": "fewer than two odometry poses matched truth stamps"}
+    E = np.stack([a for a, _ in pairs])
+    T = np.stack([b for _, b in pairs])
+    align = T[0] @ inv_T(E[0])
+    E_al = align @ E  # estimated poses in the truth's world frame
+    err = np.linalg.norm(E_al[:, :3, 3] - T[:, :3, 3], axis=1)
+    dist = float(np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1).sum())
+    return {"drift_pct": round(100.0 * float(err[-1]) / dist, 3) if dist > 1e-6 else None,
+            "ate_rmse_m": round(float(np.sqrt(np.mean(err ** 2))), 4), "final_error_m": round(float(err[-1]), 4),
+            "distance_m": round(dist, 3), "poses": len(pairs)}
+
+
+def grid_error(grid: Grid, truth: Grid) -> dict:
+    """MAE (kg/m²) of ``grid``'s density against ``truth`` on the cells ``grid`` observed, sampled at
+    each estimated cell's centre (world metres)."""
+    est = grid.layers.get("density_kg_m2")
+    true = truth.layers.get("density_kg_m2")
+    if est is None or true is None:
+        return {"density_mae_kg_m2": None, "reason": "a grid has no density_kg_m2 layer"}
+    rows, cols = est.shape
+    cx = grid.origin_xy[0] + (np.arange(cols) + 0.5) * grid.resolution_m
+    cy = grid.origin_xy[1] + (np.arange(rows) + 0.5) * grid.resolution_m
+    tc = np.floor((cx - truth.origin_xy[0]) / truth.resolution_m).astype(np.int64)
+    tr = np.floor((cy - truth.origin_xy[1]) / truth.resolution_m).astype(np.int64)
+    R, C = np.meshgrid(tr, tc, indexing="ij")
+    inside = (R >= 0) & (R < true.shape[0]) & (C >= 0) & (C < true.shape[1])
+    known = grid.layers.get("known")
+    observed = inside & (known > 0.5 if known is not None else np.ones_like(inside))
+    if not observed.any():
+        return {"density_mae_kg_m2": None, "cells": 0, "reason": "no observed grid cell lies inside the truth grid"}
+    e = est[observed].astype(np.float64)
+    t = true[R[observed], C[observed]].astype(np.float64)
+    return {"density_mae_kg_m2": round(float(np.mean(np.abs(e - t))), 3),
+            "density_median_ae_kg_m2": round(float(np.median(np.abs(e - t))), 3),
+            "cells": int(observed.sum()), "observed_fraction": round(float(observed.sum() / est.size), 4),
+            "obstacle_recall": _recall(e >= 1000, t >= 1000)}
+
+
+def _recall(pred: np.ndarray, truth: np.ndarray) -> float | None:
+    n = int(truth.sum())
+    return round(float((pred & truth).sum() / n), 4) if n else None
+
+
+def path_summary(scores: PathScores | None) -> dict:
+    """alpha per candidate and the chosen index of the last PathScores."""
+    if scores is None:
+        return {"alphas": [], "chosen": None, "reason": "no paths/scores came out"}
+    return {"alphas": [round(float(a), 4) for a in scores.alpha], "chosen": int(scores.chosen),
+            "chosen_alpha": round(float(scores.alpha[scores.chosen]), 4) if scores.chosen >= 0 else None,
+            "swept_mass_kg": [round(float(m), 2) for m in scores.swept_mass_kg], "grid_seq": scores.grid_seq}

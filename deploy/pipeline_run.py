@@ -1,0 +1,198 @@
+"""One run of the whole pipeline on a recording (used by ``tta demo``, ``tta bench pipeline``, tests).
+
+:func:`run_pipeline` starts a router and every available service as its own process (the
+:class:`~deploy.launcher.Launcher`, peer-to-peer on loopback), waits until each holds its liveliness
+token, replays the recording's sensor keys through them (``replay.player.play``), records the
+outputs losslessly (``replay.recorder.Recorder``) and, beside it, the end-to-end latency of every
+output sample (now − the origin wall clock the runtime carries in the Zenoh attachment), samples CPU
+and RSS of every process (psutil), waits for the pipeline to drain, reads every service's status
+counters, then stops everything. Nothing here is specific to the demo's pictures or metrics.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from common.config import TtaConfig, ZenohSettings
+from common.graph import NODES, PIPELINE
+from common.keys import TOPICS, Keys
+
+log = logging.getLogger("tta.pipeline")
+
+#: what the pipeline reads from a recording (never the truth_* topics)
+INPUT_TOPICS = ("lidar_scan", "camera_raw", "camera_rgb", "paths_candidates")
+
+
+def output_topics(services: list[str]) -> list[str]:
+    """Topics published by the given services, in graph order."""
+    out: list[str] = []
+    for s in services:
+        for t in NODES[s].publishes:
+            if t not in out:
+                out.append(t)
+    return out
+
+
+@dataclass
+class RunResult:
+    services: list[str]
+    missing: dict[str, str]
+    counts: dict[str, int] = field(default_factory=dict)  # output topic -> samples seen
+    latency_ms: dict[str, list[float]] = field(default_factory=dict)  # output topic -> end-to-end latencies
+    status: dict[str, dict] = field(default_factory=dict)  # service -> its status reply at the end
+    launcher: dict[str, Any] = field(default_factory=dict)
+    resources: dict[str, list[tuple[float, float, float]]] = field(default_factory=dict)  # name -> (t_s, cpu %, rss MB)
+    play: Any = None
+    record: Any = None
+    replay_s: float = 0.0
+    drain_s: float = 0.0
+    record_path: str | None = None
+
+    @property
+    def restarts(self) -> dict[str, int]:
+        return {n: c["restarts"] for n, c in self.launcher.get("children", {}).items()}
+
+    @property
+    def crashed(self) -> dict[str, list[int]]:
+        return {n: c["exit_codes"] for n, c in self.launcher.get("children", {}).items() if c["exit_codes"]}
+
+
+class _Latency:
+    """Direct callbacks on the output keys: count samples and keep (now − origin) in ms."""
+
+    def __init__(self, session, keys: Keys, topics: list[str]):
+        import zenoh
+
+        from common.service import unpack_origin
+
+        self.counts: dict[str, int] = defaultdict(int)
+        self.lat: dict[str, list[float]] = defaultdict(list)
+        self.last_t = time.monotonic()
+        self.subs = []
+        for t in topics:
+            def cb(sample, t=t) -> None:
+                origin = unpack_origin(sample.attachment)
+                self.counts[t] += 1
+                self.last_t = time.monotonic()
+                if origin:
+                    self.lat[t].append((time.time_ns() - origin) / 1e6)
+            self.subs.append(session.declare_subscriber(keys.topic(t), zenoh.handlers.Callback(cb, indirect=False)))
+
+    def close(self) -> None:
+        for s in self.subs:
+            try:
+                s.undeclare()
+            except Exception:
+                pass
+
+
+class _Sampler(threading.Thread):
+    """CPU % and RSS (MB) of every child process every ``period_s``."""
+
+    def __init__(self, launcher, period_s: float):
+        super().__init__(daemon=True, name="resource-sampler")
+        self.launcher, self.period_s = launcher, period_s
+        self.samples: dict[str, list[tuple[float, float, float]]] = defaultdict(list)
+        self.stop_event = threading.Event()
+        self.t0 = time.monotonic()
+
+    def run(self) -> None:
+        import psutil
+
+        procs: dict[int, Any] = {}
+        while not self.stop_event.wait(self.period_s):
+            for name, pid in self.launcher.pids().items():
+                try:
+                    p = procs.get(pid)
+                    if p is None:
+                        p = procs[pid] = psutil.Process(pid)
+                        p.cpu_percent(None)
+                        continue
+                    self.samples[name].append((round(time.monotonic() - self.t0, 2), p.cpu_percent(None),
+                                               round(p.memory_info().rss / 2**20, 1)))
+                except psutil.Error:
+                    procs.pop(pid, None)
+
+
+def run_pipeline(recording: str | Path, out_dir: str | Path, *, endpoint: str, robot: str = "r1",
+                 services: list[str] | None = None, rate: float | str = 1.0, loop_seconds: float | None = None,
+                 record_path: str | Path | None = None, record_topics: list[str] | None = None,
+                 service_options: dict[str, dict] | None = None, ready_timeout_s: float = 120.0,
+                 drain_idle_s: float = 2.0, drain_timeout_s: float = 30.0, sample_period_s: float | None = 1.0,
+                 progress: bool = True, stop: threading.Event | None = None) -> RunResult:
+    """Run the pipeline on ``recording`` once (or looped for ``loop_seconds``); see the module doc."""
+    from common.bus import open_session
+    from common.cmd_status import query_status
+    from deploy.launcher import Launcher
+    from replay.player import play
+    from replay.recorder import Recorder
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    stop = stop or threading.Event()
+    cfg = TtaConfig(robot=robot, zenoh=ZenohSettings(mode="peer", connect=[endpoint]))
+    keys = Keys(robot)
+    launcher = Launcher(cfg, services if services is not None else list(PIPELINE), log_dir=out_dir / "logs",
+                        service_options=service_options)
+    result = RunResult(services=list(launcher.services), missing=dict(launcher.missing))
+    for name, why in launcher.missing.items():
+        log.warning("missing service=%s reason=%s", name, why.replace(" ", "_"))
+    session = latency = recorder = sampler = None
+    try:
+        launcher.start()
+        t0 = time.monotonic()
+        if not launcher.wait_ready(ready_timeout_s, stop):
+            st = launcher.status()["children"]
+            raise RuntimeError("services not ready after %.0fs: %s (logs in %s)" % (
+                ready_timeout_s, ", ".join(n for n, c in st.items() if n != "router" and not c["live_token"]),
+                out_dir / "logs"))
+        log.info("pipeline_ready services=%s seconds=%.1f", ",".join(launcher.services), time.monotonic() - t0)
+        session = open_session(ZenohSettings(mode="peer", connect=[endpoint]))
+        outs = output_topics(launcher.services)
+        latency = _Latency(session, keys, outs)
+        if record_path is not None:
+            rec_topics = record_topics if record_topics is not None else outs
+            recorder = Recorder(session, record_path, [keys.topic(t) for t in rec_topics], depth=4096,
+                                metadata={"recording": str(recording), "services": ",".join(launcher.services)}).start()
+            result.record_path = str(record_path)
+        if sample_period_s:
+            sampler = _Sampler(launcher, sample_period_s)
+            sampler.start()
+        timer = None
+        if loop_seconds:
+            timer = threading.Timer(loop_seconds, stop.set)
+            timer.daemon = True
+            timer.start()
+        t_play = time.monotonic()
+        result.play = play(session, recording, rate=rate, loop=bool(loop_seconds),
+                           keys=[f"{keys.root}/{TOPICS[t]}" for t in INPUT_TOPICS], progress=progress,
+                           wait_matched_s=5.0, stop=stop)
+        if timer is not None:
+            timer.cancel()
+        result.replay_s = time.monotonic() - t_play
+        # drain: until no output for drain_idle_s (or the timeout)
+        t_drain = time.monotonic()
+        while time.monotonic() - t_drain < drain_timeout_s and time.monotonic() - latency.last_t < drain_idle_s:
+            time.sleep(0.1)
+        time.sleep(min(0.5, drain_idle_s))
+        result.drain_s = time.monotonic() - t_drain
+        _, result.status = query_status(session, keys, timeout=3.0)
+    finally:
+        if sampler is not None:
+            sampler.stop_event.set()
+            sampler.join(2)
+            result.resources = dict(sampler.samples)
+        if latency is not None:
+            latency.close()
+            result.counts, result.latency_ms = dict(latency.counts), dict(latency.lat)
+        if recorder is not None:
+            result.record = recorder.stop()
+        if session is not None:
+            session.close()
+        result.launcher = launcher.shutdown()
+    return result
