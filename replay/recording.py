@@ -249,7 +249,9 @@ class RecordingReader:
                 except StopIteration:
                     return
                 except EndOfFile:
-                    self._stop(offset, "file ends in the middle of a record (truncated, no summary)")
+                    self._stop(offset, "file ends after its last complete record (the writer never finished: no summary)"
+                               if offset >= self.report.file_size else
+                               "file ends in the middle of a record (truncated, no summary)")
                     return
                 except Exception as e:  # CRC mismatch, garbage opcode/length, bad compression
                     self._stop(offset, f"{type(e).__name__}: {e}")

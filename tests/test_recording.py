@@ -131,6 +131,26 @@ def test_replay_of_a_truncated_file_replays_the_readable_part_and_says_where_it_
     assert [(k, d) for k, _, _, d in content(got)] == [(m.key, m.data) for m in readable] == items[: len(readable)]
 
 
+def test_a_killed_recorder_leaves_a_file_whose_finished_chunks_replay(spawn, session, router, tmp_path):
+    out = tmp_path / "k.mcap"
+    rec = spawn("record", str(out), "--keys", "tta/r1/lidar/scan")
+    assert rec.wait_log("recording path="), rec.log()
+    pub = session.declare_publisher("tta/r1/lidar/scan", congestion_control=zenoh.CongestionControl.BLOCK)
+    wait_matched(pub)
+    sent = [encode(scan(i, n=5000)) for i in range(45)]  # ~110 kB each, 1 MB chunks: the last one unfinished
+    for data in sent:
+        pub.put(data)
+    assert wait_for(lambda: out.stat().st_size > 2_500_000, 20), out.stat().st_size
+    rec.stop(signal.SIGKILL)
+    reader = RecordingReader(out)
+    got = [m.data for m in reader]
+    assert not reader.indexed and not reader.report.complete
+    assert 0 < len(got) <= len(sent) and got == sent[: len(got)]
+    p = run(["replay", str(out), "--rate", "max", "--wait", "0.2", "--no-progress"], router)
+    assert p.p.returncode == 1 and f"frames={len(got)}" in p.log(), p.log()
+    assert "recording damaged" in p.log() and "Traceback" not in p.log()
+
+
 def test_replay_with_no_subscriber_sends_anyway_and_says_so(router, tmp_path):
     f = tmp_path / "a.mcap"
     write_file(f, frames(3))
