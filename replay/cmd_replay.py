@@ -2,7 +2,7 @@
 [--keys PATTERN ...] [--robot NAME]``.
 
 Every frame goes out byte for byte on its recorded key, with the recorded timing divided by
---rate (``max``: as fast as the subscribers take them, lossless back-pressure). Prints the frames
+--rate (``max``: as fast as the subscribers take them); lossless (BLOCK) unless --drop. Prints the frames
 sent per key at the end and which keys had no subscriber. A damaged or truncated recording is
 replayed as far as it is readable; the end report says where it stopped (exit code 1).
 --robot remaps ``tta/<old>/...`` keys and the frames' robot field to NAME.
@@ -23,6 +23,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="replay only recorded keys matching these Zenoh key expressions (e.g. 'tta/*/lidar/**')")
     p.add_argument("--wait", type=float, default=2.0, metavar="S",
                    help="wait up to S seconds for subscribers to match before the first frame (default 2)")
+    p.add_argument("--drop", action="store_true",
+                   help="sensor-like CongestionControl.DROP instead of the lossless default BLOCK")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -41,7 +43,7 @@ def main(args: argparse.Namespace) -> int:
     session = open_session(cfg.zenoh)
     try:
         stats = play(session, args.recording, rate=rate, loop=args.loop, keys=args.keys,
-                     progress=not args.no_progress, robot=args.robot, wait_matched_s=args.wait, stop=stop)
+                     progress=not args.no_progress, robot=args.robot, wait_matched_s=args.wait, stop=stop, block=not args.drop)
     finally:
         session.close()
     for line in stats.summary_lines():

@@ -3,9 +3,9 @@ pipeline benchmark; a stable API).
 
 Every message's original bytes go out on its recorded key, with the recorded relative timing
 (MCAP log time = frame ``stamp_ns``) divided by ``rate``, or as fast as the subscribers take them
-(``rate="max"``, publisher ``CongestionControl.BLOCK``). Each put carries the wall-clock send time
-in its attachment (:func:`common.service.pack_origin`), which the runtime uses for end-to-end
-latency. Keys without any matched subscriber (Zenoh publisher matching status) are reported. A
+(``rate="max"``); publishers use ``CongestionControl.BLOCK`` (lossless) unless told otherwise.
+Each put carries the wall-clock send time in its attachment (:func:`common.service.pack_origin`),
+which the runtime uses for end-to-end latency. Keys without any matched subscriber (Zenoh publisher matching status) are reported. A
 damaged or truncated file is replayed as far as it is readable and the stats say where it stopped.
 
 With ``robot`` set, keys ``tta/<old>/...`` become ``tta/<robot>/...`` and the frame's ``robot``
@@ -177,8 +177,11 @@ def play(session: zenoh.Session, path: str | os.PathLike, rate: Rate = 1.0, loop
     - ``wait_matched_s``: before the first frame on a key, wait up to this long (once per replay,
       shared by all keys) for a subscriber to match, so a just-started pipeline misses nothing;
       keys still unmatched are sent anyway and reported in ``no_subscriber``.
-    - ``block``: publisher congestion control; default BLOCK for ``"max"``, DROP for timed rates
-      (a sensor does not wait for its consumers).
+    - ``block``: publisher congestion control, default BLOCK at every rate: measured here, a
+      timed replay of a 2 s park scenario with DROP lost 4 of 102 frames in the first burst
+      (scan + raw + RGB at once); tta's subscribers only enqueue, so BLOCK never lets a slow
+      service stall the replay, it only delays a put while the transport is congested (the delay
+      shows in ``late_ms_max``). ``block=False`` gives sensor-like DROP.
     - ``stop``: an event that ends the replay early (``stopped_early``).
     Raises FileNotFoundError / RecordingDamaged (ValueError) when the file is missing or no MCAP.
     """
@@ -187,7 +190,7 @@ def play(session: zenoh.Session, path: str | os.PathLike, rate: Rate = 1.0, loop
         check_robot(robot)
     reader = RecordingReader(path, keys)
     stats = PlayStats(path=str(path), rate=rate)
-    pubs = _Publishers(session, block=(rate == "max") if block is None else block)
+    pubs = _Publishers(session, block=True if block is None else block)
     remapped_keys: dict[str, str] = {}
     wait_budget_end: float | None = None
     bar = None
