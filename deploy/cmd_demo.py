@@ -42,15 +42,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 # --- the recording --------------------------------------------------------------------------------
 
-def scenario_recording(scenario: str, seed: int, seconds: float, cache: str | Path, progress: bool = True) -> Path:
-    """The cached recording for (scenario, seed, seconds), generated on first use (atomically)."""
+def scenario_recording(scenario: str, seed: int, seconds: float, cache: str | Path, progress: bool = True,
+                       lidar_rate_hz: float = 10.0) -> Path:
+    """The cached recording for (scenario, seed, seconds, rate), generated on first use (atomically)."""
     from replay.sim.scenarios import SimParams, make_scenario
 
-    path = Path(cache) / f"{scenario}-seed{seed}-{seconds:g}s.mcap"
+    rate = "" if lidar_rate_hz == 10.0 else f"-{lidar_rate_hz:g}hz"
+    path = Path(cache) / f"{scenario}-seed{seed}-{seconds:g}s{rate}.mcap"
     if path.is_file() and path.stat().st_size > 0:
         log.info("recording_reused path=%s", path)
         return path
-    params = SimParams.checked(scenario=scenario, seed=seed, seconds=seconds)
+    params = SimParams.checked(scenario=scenario, seed=seed, seconds=seconds, lidar_rate_hz=lidar_rate_hz)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(f".tmp{os.getpid()}.mcap")
     t0 = time.monotonic()

@@ -119,15 +119,38 @@ class _Sampler(threading.Thread):
                     procs.pop(pid, None)
 
 
+def service_statuses(session, keys: Keys, names: list[str], timeout_s: float = 5.0) -> dict[str, dict]:
+    """service -> its status reply, asking each ``status/<service>`` queryable by name (a wildcard
+    query can be answered by only some queryables); retried until each answers or the timeout."""
+    import json
+
+    import zenoh
+
+    out: dict[str, dict] = {}
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and len(out) < len(names):
+        for n in names:
+            if n in out:
+                continue
+            for reply in session.get(keys.status(n), target=zenoh.QueryTarget.ALL, timeout=1.0):
+                if reply.ok is not None:
+                    try:
+                        out[n] = json.loads(reply.ok.payload.to_bytes())
+                    except ValueError:
+                        pass
+    return out
+
+
 def run_pipeline(recording: str | Path, out_dir: str | Path, *, endpoint: str, robot: str = "r1",
                  services: list[str] | None = None, rate: float | str = 1.0, loop_seconds: float | None = None,
                  record_path: str | Path | None = None, record_topics: list[str] | None = None,
                  service_options: dict[str, dict] | None = None, ready_timeout_s: float = 120.0,
                  drain_idle_s: float = 2.0, drain_timeout_s: float = 30.0, sample_period_s: float | None = 1.0,
-                 progress: bool = True, stop: threading.Event | None = None) -> RunResult:
-    """Run the pipeline on ``recording`` once (or looped for ``loop_seconds``); see the module doc."""
+                 progress: bool = True, stop: threading.Event | None = None, feed=None) -> RunResult:
+    """Run the pipeline on ``recording`` once (or looped for ``loop_seconds``); see the module doc.
+
+    ``feed(session, stop) -> stats`` replaces the replay (stats need ``.sent``: key -> frames)."""
     from common.bus import open_session
-    from common.cmd_status import query_status
     from deploy.launcher import Launcher
     from replay.player import play
     from replay.recorder import Recorder
@@ -169,9 +192,12 @@ def run_pipeline(recording: str | Path, out_dir: str | Path, *, endpoint: str, r
             timer.daemon = True
             timer.start()
         t_play = time.monotonic()
-        result.play = play(session, recording, rate=rate, loop=bool(loop_seconds),
-                           keys=[f"{keys.root}/{TOPICS[t]}" for t in INPUT_TOPICS], progress=progress,
-                           wait_matched_s=5.0, stop=stop)
+        if feed is not None:
+            result.play = feed(session, stop)
+        else:
+            result.play = play(session, recording, rate=rate, loop=bool(loop_seconds),
+                               keys=[f"{keys.root}/{TOPICS[t]}" for t in INPUT_TOPICS], progress=progress,
+                               wait_matched_s=5.0, stop=stop)
         if timer is not None:
             timer.cancel()
         result.replay_s = time.monotonic() - t_play
@@ -181,7 +207,7 @@ def run_pipeline(recording: str | Path, out_dir: str | Path, *, endpoint: str, r
             time.sleep(0.1)
         time.sleep(min(0.5, drain_idle_s))
         result.drain_s = time.monotonic() - t_drain
-        _, result.status = query_status(session, keys, timeout=3.0)
+        result.status = service_statuses(session, keys, launcher.services, timeout_s=5.0)
     finally:
         if sampler is not None:
             sampler.stop_event.set()

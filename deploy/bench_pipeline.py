@@ -1,0 +1,201 @@
+"""End-to-end pipeline benchmark: every service fed at the sensor rate, scans in vs scores out.
+
+``tta bench pipeline --rate 10|20 --seconds 60 --json OUT [--soak 3600]``
+
+A park scenario recorded at ``--rate`` Hz (generated once and cached) is fed to all services (each
+its own process, launched as by ``tta up``) at its recorded timing, looped with seq and stamp_ns
+shifted each pass so that every frame is new to the pipeline (the drive restarts at the track's
+start: the odometry resets once per pass). Reported: scans in, scores out, drops/skips/rejects
+per stage (status counters), end-to-end latency scan→scores p50/p95/p99 (origin wall clock carried
+in the Zenoh attachment), per-stage latency, CPU % and RSS MB per process over time (one sample
+per ``--sample`` s), and, for soaks, latency p95 and RSS per minute (flat = no leak, no backlog).
+JSON keys: ``rate_hz``, ``scans_in``, ``scores_out``, ``dropped``, ``latency_ms: {p50, p95, p99}``,
+``rss_mb_max`` and the details.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger("tta.bench.pipeline")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--rate", type=float, default=10.0, help="LiDAR (and camera) rate, Hz: 10 or 20 (XT-32)")
+    p.add_argument("--seconds", type=float, default=60.0, help="how long to feed the pipeline")
+    p.add_argument("--soak", type=float, default=None, metavar="S", help="soak test: feed for S seconds (e.g. 3600)")
+    p.add_argument("--scenario", default="park")
+    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--scenario-seconds", type=float, default=10.0, help="length of the looped recording")
+    p.add_argument("--recording", default=None, help="loop this recording instead of a generated scenario")
+    p.add_argument("--cache", default="out/recordings")
+    p.add_argument("--out", default="out/bench_pipeline", help="logs of the services go to OUT/logs")
+    p.add_argument("--services", default=None, help="comma-separated subset (default: the whole pipeline)")
+    p.add_argument("--sample", type=float, default=1.0, help="CPU/RSS sampling period, s")
+
+
+@dataclass
+class FeedStats:
+    sent: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    passes: int = 0
+    late_ms_max: float = 0.0
+    duration_s: float = 0.0
+
+
+def retimed(data: bytes, dseq: int, dstamp_ns: int) -> bytes:
+    """The frame with ``seq`` += dseq and ``stamp_ns`` += dstamp_ns (arrays stay binary blobs)."""
+    import msgpack
+
+    body = msgpack.unpackb(data, raw=False, strict_map_key=True)
+    body["seq"] += dseq
+    body["stamp_ns"] += dstamp_ns
+    if isinstance(body.get("raw_seq"), int) and body["raw_seq"] >= 0:
+        body["raw_seq"] += dseq
+    return msgpack.packb(body, use_bin_type=True)
+
+
+class LoopFeeder:
+    """Publishes the recording's sensor frames at their recorded timing for ``seconds``, looping with
+    seq/stamp offsets; each put carries the send wall clock as origin (common.service.pack_origin)."""
+
+    def __init__(self, recording: str | Path, seconds: float, robot: str = "r1"):
+        from common.codec import decode
+        from common.keys import TOPICS, Keys
+        from deploy.pipeline_run import INPUT_TOPICS
+        from replay.recording import read_recording
+
+        keys = Keys(robot)
+        wanted = [keys.topic(t) for t in INPUT_TOPICS if t in TOPICS]
+        self.frames = []  # (key, t_rel_s, seq, data)
+        for m in read_recording(recording, wanted):
+            self.frames.append((m.key, m.log_time_ns, m.data))
+        if not self.frames:
+            raise ValueError(f"{recording}: no sensor frames ({', '.join(wanted)})")
+        t0 = self.frames[0][1]
+        seqs = [decode(d).seq for _, _, d in self.frames]
+        self.period_s = (self.frames[-1][1] - t0) / 1e9
+        n_scans = sum(1 for k, _, _ in self.frames if k.endswith("/lidar/scan"))
+        self.pass_s = self.period_s + (self.period_s / max(n_scans - 1, 1))  # one sweep after the last
+        self.dseq = max(seqs) + 1
+        self.frames = [(k, (t - t0) / 1e9, d) for k, t, d in self.frames]
+        self.seconds = seconds
+
+    def __call__(self, session, stop) -> FeedStats:
+        import zenoh
+
+        from common.service import pack_origin
+
+        pubs = {k: session.declare_publisher(k, congestion_control=zenoh.CongestionControl.DROP)
+                for k in {k for k, _, _ in self.frames}}
+        for _ in range(50):  # up to 5 s for the subscribers to match
+            if all(p.matching_status.matching for p in pubs.values()):
+                break
+            time.sleep(0.1)
+        st = FeedStats()
+        t_start = time.monotonic()
+        try:
+            while not stop.is_set():
+                base = t_start + st.passes * self.pass_s
+                for key, t_rel, data in self.frames:
+                    due = base + t_rel
+                    if due - t_start > self.seconds or stop.is_set():
+                        return st
+                    wait = due - time.monotonic()
+                    if wait > 0:
+                        time.sleep(wait)
+                    else:
+                        st.late_ms_max = max(st.late_ms_max, -wait * 1e3)
+                    payload = data if st.passes == 0 else retimed(data, st.passes * self.dseq,
+                                                                  int(round(st.passes * self.pass_s * 1e9)))
+                    pubs[key].put(payload, attachment=pack_origin(time.time_ns()))
+                    st.sent[key] += 1
+                st.passes += 1
+        finally:
+            st.duration_s = time.monotonic() - t_start
+            st.sent = dict(st.sent)
+            for p in pubs.values():
+                p.undeclare()
+        return st
+
+
+def per_minute(latencies_ms: list[float], resources: dict, seconds: float) -> list[dict]:
+    """RSS (sum over processes) per minute: for soaks. Latencies are per sample, not timed: split evenly."""
+    out = []
+    minutes = max(1, int(np.ceil(seconds / 60.0)))
+    lat = np.asarray(latencies_ms)
+    for m in range(minutes):
+        chunk = lat[int(len(lat) * m / minutes):int(len(lat) * (m + 1) / minutes)]
+        rss = 0.0
+        for samples in resources.values():
+            vals = [r for (t, _, r) in samples if m * 60 <= t < (m + 1) * 60]
+            rss += max(vals) if vals else 0.0
+        out.append({"minute": m, "latency_ms_p95": round(float(np.percentile(chunk, 95)), 2) if chunk.size else None,
+                    "rss_mb_total": round(rss, 1)})
+    return out
+
+
+def main(args: argparse.Namespace) -> int:
+    import socket
+
+    from common.cmd_bench import write_json
+    from deploy.cmd_demo import scenario_recording
+    from deploy.metrics import percentiles
+    from deploy.pipeline_run import run_pipeline
+
+    seconds = args.soak or args.seconds
+    recording = Path(args.recording) if args.recording else scenario_recording(
+        args.scenario, args.seed, args.scenario_seconds, args.cache, lidar_rate_hz=args.rate)
+    feeder = LoopFeeder(recording, seconds)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    services = [s.strip() for s in args.services.split(",") if s.strip()] if args.services else None
+    print(f"bench pipeline: {recording} looped for {seconds:.0f} s at {args.rate:g} Hz; logs in {args.out}/logs",
+          flush=True)
+    r = run_pipeline(recording, args.out, endpoint=endpoint, services=services, sample_period_s=args.sample,
+                     progress=False, feed=feeder, drain_idle_s=3.0)
+    last = next((t for t in ("paths_scores", "grid", "map_update", "fusion_cloud", "odom_scan") if r.counts.get(t)), None)
+    scans_in = sum(n for k, n in r.play.sent.items() if k.endswith("/lidar/scan"))
+    per_stage = {n: {k: s.get(k, 0) for k in ("received", "processed", "dropped", "skipped", "rejected", "errors",
+                                              "published", "latency_ms_p95")}
+                 for n, s in r.status.items()}
+    procs = {}
+    for name, samples in r.resources.items():
+        cpu = [c for (_, c, _) in samples]
+        rss = [m for (_, _, m) in samples]
+        procs[name] = {"cpu_pct_mean": round(float(np.mean(cpu)), 1) if cpu else None,
+                       "cpu_pct_max": round(float(np.max(cpu)), 1) if cpu else None,
+                       "rss_mb_first": rss[0] if rss else None, "rss_mb_last": rss[-1] if rss else None,
+                       "rss_mb_max": max(rss) if rss else None, "samples": samples if args.soak else samples[::5]}
+    lat = r.latency_ms.get(last, [])
+    result = {
+        "rate_hz": args.rate, "seconds": seconds, "recording": str(recording), "passes": r.play.passes,
+        "services": r.services, "missing": r.missing,
+        "scans_in": scans_in, "scores_out": r.counts.get("paths_scores", 0),
+        "last_stage": last, "last_stage_out": r.counts.get(last, 0) if last else 0,
+        "dropped": sum(int(s.get("dropped", 0)) for s in r.status.values()),
+        "skipped": sum(int(s.get("skipped", 0)) for s in r.status.values()),
+        "latency_ms": {**percentiles(lat), "stage": f"lidar_scan->{last}" if last else None},
+        "latency_ms_per_stage": {t: percentiles(v) for t, v in r.latency_ms.items()},
+        "per_stage": per_stage, "frames_out": r.counts, "feed_late_ms_max": round(r.play.late_ms_max, 1),
+        "rss_mb_max": max((p["rss_mb_max"] or 0) for p in procs.values()) if procs else None,
+        "processes": procs, "restarts": r.restarts, "crashed": r.crashed,
+    }
+    if args.soak:
+        result["per_minute"] = per_minute(lat, r.resources, seconds)
+    print(f"rate={args.rate:g} Hz scans_in={scans_in} scores_out={result['scores_out']} ({last}={result['last_stage_out']}) "
+          f"dropped={result['dropped']} skipped={result['skipped']} latency {result['latency_ms']['stage']} "
+          f"p50={result['latency_ms']['p50']} p95={result['latency_ms']['p95']} p99={result['latency_ms']['p99']} ms "
+          f"rss_mb_max={result['rss_mb_max']}", flush=True)
+    for n, s in per_stage.items():
+        print(f"  {n:<20} " + " ".join(f"{k}={v}" for k, v in s.items()), flush=True)
+    if r.missing:
+        print("  missing: " + ", ".join(r.missing), flush=True)
+    write_json(args.json, result)
+    return 0
