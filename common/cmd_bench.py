@@ -23,6 +23,7 @@ BENCHES: dict[str, str] = {
     "paths": "services.path_scorer.bench",
     "pipeline": "deploy.bench_pipeline",
     "recording": "replay.bench",
+    "sim": "replay.sim.bench",
 }
 
 
