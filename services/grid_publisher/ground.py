@@ -1,0 +1,153 @@
+"""Ground model: one RANSAC plane per square tile of the world (Open3D ``segment_plane``), DESIGN §1.6.
+
+Per tile (default 5 m × 5 m, world frame, metres) the plane is fitted on the *lowest* voxel centre
+of every (x, y) column in the tile, so canopies and walls do not pull the plane up; a plane whose
+normal leans more than ``max_slope_deg`` from vertical is refused. Tiles with fewer than
+``min_columns`` columns (or a refused plane) borrow the plane of the nearest fitted tile within
+``borrow_rings`` tiles, else use a level plane at the 10th percentile of their lowest points. So
+sloped and uneven fields get a piecewise-planar ground. Planes are cached per tile and refitted only
+for tiles marked dirty (voxels added or evicted there).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+
+@dataclass
+class GroundSettings:
+    tile_m: float = 5.0
+    distance_m: float = 0.08        # RANSAC inlier distance
+    min_columns: int = 30
+    max_slope_deg: float = 30.0
+    iterations: int = 200
+    borrow_rings: int = 2
+    seed: int = 0
+    refit_change: float = 0.1       # a dirty tile is refitted when its column count changed by this fraction
+
+
+def lowest_per_column(ijk: np.ndarray) -> np.ndarray:
+    """Index of the lowest voxel (smallest k) of every (i, j) column (sort-based, vectorised)."""
+    if len(ijk) == 0:
+        return np.zeros(0, np.int64)
+    order = np.lexsort((ijk[:, 2], ijk[:, 1], ijk[:, 0]))
+    s = ijk[order]
+    first = np.ones(len(s), bool)
+    first[1:] = (s[1:, 0] != s[:-1, 0]) | (s[1:, 1] != s[:-1, 1])
+    return order[first]
+
+
+def fit_plane(points: np.ndarray, s: GroundSettings) -> np.ndarray | None:
+    """RANSAC plane ``(a, b, c, d)`` with ``a x + b y + c z + d = 0``, c > 0, |n| = 1 (Open3D), or
+    None when there are too few points or the plane is steeper than ``max_slope_deg``."""
+    if len(points) < max(3, s.min_columns):
+        return None
+    o3d.utility.random.seed(s.seed)
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
+    model, inliers = pc.segment_plane(s.distance_m, 3, s.iterations)
+    plane = np.asarray(model, np.float64).reshape(4)
+    norm = np.linalg.norm(plane[:3])
+    if not np.isfinite(plane).all() or norm == 0 or len(inliers) < 3:
+        return None
+    plane = plane / norm
+    if plane[2] < 0:
+        plane = -plane
+    if plane[2] < math.cos(math.radians(s.max_slope_deg)):
+        return None
+    return plane
+
+
+class GroundModel:
+    """Cached per-tile planes over a voxel map. ``update(centres_lowest, tiles_dirty)`` refits;
+    ``height(x, y)`` gives the ground z (NaN where no tile has a plane)."""
+
+    def __init__(self, settings: GroundSettings | None = None):
+        self.s = settings or GroundSettings()
+        self.fitted: dict[tuple[int, int], np.ndarray] = {}   # tile -> plane from its own points
+        self.level: dict[tuple[int, int], float] = {}          # tile -> fallback level z
+        self.planes: dict[tuple[int, int], np.ndarray] = {}    # tile -> plane used (own or borrowed)
+        self.columns: dict[tuple[int, int], int] = {}          # tile -> column count at the last fit
+        self.fits = 0
+        self.version = 0  # bumped whenever a plane changes
+
+    def tile_of(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return np.floor(np.asarray(x) / self.s.tile_m).astype(np.int64), np.floor(np.asarray(y) / self.s.tile_m).astype(np.int64)
+
+    def refit(self, lowest_xyz: np.ndarray, tiles: set[tuple[int, int]] | None = None) -> None:
+        """Refit the planes of ``tiles`` (all tiles present when None) from the lowest column points
+        (N, 3) world metres, then resolve borrowed planes for every known tile."""
+        tx, ty = self.tile_of(lowest_xyz[:, 0], lowest_xyz[:, 1])
+        key = tx * 1_000_003 + ty
+        order = np.argsort(key, kind="stable")
+        ks = key[order]
+        starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]]) if len(ks) else np.zeros(0, np.int64)
+        ends = np.r_[starts[1:], len(ks)]
+        present = set()
+        for a, b in zip(starts, ends, strict=True):  # one Open3D call per tile, not per point
+            idx = order[a:b]
+            t = (int(tx[idx[0]]), int(ty[idx[0]]))
+            present.add(t)
+            if tiles is not None and t not in tiles and (t in self.fitted or t in self.level):
+                continue
+            last = self.columns.get(t)
+            if last is not None and abs(len(idx) - last) < max(20, self.s.refit_change * last):
+                continue  # the ground of this tile has barely changed: keep its plane
+            pts = lowest_xyz[idx]
+            self.columns[t] = len(idx)
+            plane = fit_plane(pts, self.s)
+            self.fits += 1
+            if plane is None:
+                self.fitted.pop(t, None)
+            else:
+                self.fitted[t] = plane
+            self.level[t] = float(np.percentile(pts[:, 2], 10))
+        for t in list(self.level):  # tiles whose voxels are all gone
+            if t not in present and (tiles is None or t in tiles):
+                self.level.pop(t, None)
+                self.fitted.pop(t, None)
+                self.columns.pop(t, None)
+        self._resolve()
+        self.version += 1
+
+    def _resolve(self) -> None:
+        self.planes = {}
+        for t in self.level:
+            if t in self.fitted:
+                self.planes[t] = self.fitted[t]
+                continue
+            best = None
+            for ring in range(1, self.s.borrow_rings + 1):
+                cands = [(dx * dx + dy * dy, (t[0] + dx, t[1] + dy)) for dx in range(-ring, ring + 1)
+                         for dy in range(-ring, ring + 1) if max(abs(dx), abs(dy)) == ring
+                         and (t[0] + dx, t[1] + dy) in self.fitted]
+                if cands:
+                    best = self.fitted[min(cands)[1]]
+                    break
+            self.planes[t] = best if best is not None else np.array([0.0, 0.0, 1.0, -self.level[t]])
+
+    def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Ground z (m) at world (x, y) from the plane of the tile containing it; NaN without one."""
+        x = np.asarray(x, np.float64)
+        y = np.asarray(y, np.float64)
+        out = np.full(x.shape, np.nan)
+        if not self.planes:
+            return out
+        tx, ty = self.tile_of(x, y)
+        keys = np.array(list(self.planes), np.int64).reshape(-1, 2)
+        P = np.array(list(self.planes.values()))
+        # dense lookup over the bounding box of known tiles
+        x0, y0 = keys[:, 0].min(), keys[:, 1].min()
+        w, h = keys[:, 0].max() - x0 + 1, keys[:, 1].max() - y0 + 1
+        lut = np.full((w, h), -1, np.int64)
+        lut[keys[:, 0] - x0, keys[:, 1] - y0] = np.arange(len(keys))
+        ix, iy = tx - x0, ty - y0
+        ok = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+        sel = np.full(x.shape, -1, np.int64)
+        sel[ok] = lut[ix[ok], iy[ok]]
+        has = sel >= 0
+        p = P[sel[has]]
+        out[has] = -(p[:, 0] * x[has] + p[:, 1] * y[has] + p[:, 3]) / p[:, 2]
+        return out

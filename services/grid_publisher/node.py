@@ -1,0 +1,181 @@
+"""``tta run grid_publisher``: map/update + odom/pose → grid (robot-centred layers), plus the grid
+queryable.
+
+Inputs: ``map_update`` (lossless FIFO; each MapUpdate is applied to the local voxel copy),
+``odom_pose`` (latest; the grid is centred on it — without one, on the last MapUpdate's
+``T_world_lidar``). Every tick (``tick_hz``, default 5) the grid is rebuilt when the map or the
+pose changed and published; an unchanged grid is republished once per ``idle_republish_s``.
+
+Queryable ``tta/<robot>/grid?x0=…;y0=…;x1=…;y1=…;layers=a,b;compress=zstd`` answers any window in
+world metres (default: the whole latest grid) and any layers (default: all) as a ``tta.Grid/1``
+frame on the same cell lattice; cells outside the latest grid get the layer's fill value
+(density = unknown, known = 0, class = −1, others NaN). With ``compress=zstd`` the reply payload
+is the zstd-compressed msgpack frame (it starts with the zstd magic ``28 b5 2f fd``; msgpack frames
+never do) — :func:`decode_grid_reply` handles both.
+
+Options (``--opt`` or ``[services.grid_publisher]``): ``tick_hz``, ``size_m`` (40), ``resolution_m``
+(0.1), ``unknown_kg_m2`` (default the robot mass), ``robot_height_m`` (default the profile height),
+``tile_m`` (5), ``ground_tol_m``, ``min_hits``, ``max_window_cells`` (4 000 000), ``idle_republish_s``.
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import zstandard
+
+from common.codec import decode, encode
+from common.config import TtaConfig
+from common.frames import Grid, MapUpdate, Pose
+from common.geometry import yaw_of
+from common.service import Input, Output, QueryError, Service
+from services.grid_publisher.grid import LAYERS, GridBuilder, GridSettings, fill_value
+from services.grid_publisher.ground import GroundSettings
+
+ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
+
+
+def decode_grid_reply(payload: bytes) -> Grid:
+    """A grid query reply (plain or zstd-compressed msgpack) -> Grid frame."""
+    if payload[:4] == ZSTD_MAGIC:
+        payload = zstandard.ZstdDecompressor().decompress(payload)
+    return decode(payload, Grid)
+
+
+def window_of(grid: Grid, x0: float, y0: float, x1: float, y1: float, layers: list[str],
+              unknown_kg_m2: float) -> Grid:
+    """The cells of ``grid``'s lattice that overlap [x0, x1) × [y0, y1) (world metres), with the
+    asked layers; cells beyond the grid get :func:`fill_value`."""
+    res = grid.resolution_m
+    ox, oy = grid.origin_xy
+    c0, c1 = math.floor((x0 - ox) / res + 1e-9), math.ceil((x1 - ox) / res - 1e-9)
+    r0, r1 = math.floor((y0 - oy) / res + 1e-9), math.ceil((y1 - oy) / res - 1e-9)
+    rows, cols = grid.shape
+    rr0, rr1, cc0, cc1 = max(r0, 0), min(r1, rows), max(c0, 0), min(c1, cols)
+    out = {}
+    for name in layers:
+        a = np.full((r1 - r0, c1 - c0), fill_value(name, unknown_kg_m2), np.float32)
+        if rr0 < rr1 and cc0 < cc1:
+            a[rr0 - r0:rr1 - r0, cc0 - c0:cc1 - c0] = grid.layers[name][rr0:rr1, cc0:cc1]
+        out[name] = a
+    return Grid(robot=grid.robot, seq=grid.seq, stamp_ns=grid.stamp_ns, frame_id=grid.frame_id,
+                origin_xy=np.array([ox + c0 * res, oy + r0 * res]), resolution_m=res, layers=out,
+                robot_xy_yaw=grid.robot_xy_yaw)
+
+
+class GridPublisher(Service):
+    name = "grid_publisher"
+
+    def __init__(self, cfg: TtaConfig, options: dict | None = None):
+        super().__init__(cfg, options)
+        o = self.options
+        prof = cfg.robot_profile
+        self.tick_hz = float(o.get("tick_hz", 5.0))
+        self.unknown = float(o.get("unknown_kg_m2", prof.mass_kg))
+        self.max_window_cells = int(o.get("max_window_cells", 4_000_000))
+        self.idle_republish_s = float(o.get("idle_republish_s", 1.0))
+        settings = GridSettings(size_m=float(o.get("size_m", 40.0)), resolution_m=float(o.get("resolution_m", 0.1)),
+                                robot_height_m=float(o.get("robot_height_m", prof.height_m)), unknown_kg_m2=self.unknown,
+                                ground_tol_m=o.get("ground_tol_m"), min_hits=int(o.get("min_hits", 1)),
+                                ground=GroundSettings(tile_m=float(o.get("tile_m", 5.0))))
+        self.builder = GridBuilder(settings)
+        self.inputs = {"map_update": Input("map_update", MapUpdate, mode="fifo", depth=int(o.get("depth", 64))),
+                       "odom_pose": Input("odom_pose", Pose, mode="latest")}
+        self.outputs = {"grid": Output("grid")}
+        self.queryables = {"grid": "grid"}
+        self.pose_xy_yaw: np.ndarray | None = None
+        self.stamp_ns = 0
+        self.changed = False
+        self.latest: Grid | None = None
+        self.latest_bytes: bytes | None = None
+        self.last_pub = 0.0
+        self.seq = 0
+        self.builds = 0
+        self.build_ms_last = 0.0
+        self.queries = 0
+
+    def on_frame(self, input_name: str, frame) -> None:
+        if input_name == "map_update":
+            self.builder.apply(frame)
+            self.changed = True
+            self.stamp_ns = max(self.stamp_ns, frame.stamp_ns)
+            if frame.T_world_lidar is not None and self.pose_xy_yaw is None:
+                T = frame.T_world_lidar
+                self._fallback_pose = np.array([T[0, 3], T[1, 3], yaw_of(T)])
+        else:
+            T = frame.T_world_lidar
+            new = np.array([T[0, 3], T[1, 3], yaw_of(T)])
+            if self.pose_xy_yaw is None or not np.allclose(new, self.pose_xy_yaw, atol=1e-6):
+                self.changed = True
+            self.pose_xy_yaw = new
+            self.stamp_ns = max(self.stamp_ns, frame.stamp_ns)
+
+    def _centre(self) -> np.ndarray | None:
+        if self.pose_xy_yaw is not None:
+            return self.pose_xy_yaw
+        return getattr(self, "_fallback_pose", None)
+
+    def on_tick(self) -> None:
+        pose = self._centre()
+        if pose is None:
+            return
+        now = time.monotonic()
+        if self.changed or self.latest is None:
+            t0 = time.perf_counter()
+            origin, layers = self.builder.build(pose[:2])
+            self.build_ms_last = (time.perf_counter() - t0) * 1e3
+            self.builds += 1
+            self.latest = Grid(robot=self.cfg.robot, seq=self.seq, stamp_ns=self.stamp_ns, frame_id="world",
+                               origin_xy=origin, resolution_m=self.builder.s.resolution_m, layers=layers,
+                               robot_xy_yaw=np.asarray(pose, np.float64))
+            self.seq += 1
+            self.latest_bytes = encode(self.latest)
+            self.changed = False
+        elif now - self.last_pub < self.idle_republish_s:
+            return
+        self.publish("grid", self.latest_bytes)
+        self.last_pub = now
+
+    def on_query(self, name: str, params: dict[str, str], payload: bytes | None) -> bytes | Grid:
+        self.queries += 1
+        g = self.latest
+        if g is None:
+            raise QueryError("no grid yet: the grid publisher has received no pose or map update")
+        rows, cols = g.shape
+        full = (g.origin_xy[0], g.origin_xy[1], g.origin_xy[0] + cols * g.resolution_m, g.origin_xy[1] + rows * g.resolution_m)
+        vals = []
+        for i, k in enumerate(("x0", "y0", "x1", "y1")):
+            v = params.get(k)
+            try:
+                f = float(v) if v not in (None, "") else float(full[i])
+            except ValueError:
+                raise QueryError(f"{k}={v!r}: expected a number (world metres)") from None
+            if not math.isfinite(f):
+                raise QueryError(f"{k}={v!r}: must be finite")
+            vals.append(f)
+        x0, y0, x1, y1 = vals
+        if x1 <= x0 or y1 <= y0:
+            raise QueryError(f"empty window x0={x0} y0={y0} x1={x1} y1={y1}: need x1 > x0 and y1 > y0")
+        n_cells = math.ceil((x1 - x0) / g.resolution_m + 1) * math.ceil((y1 - y0) / g.resolution_m + 1)
+        if n_cells > self.max_window_cells:
+            raise QueryError(f"window of ~{n_cells} cells exceeds max_window_cells={self.max_window_cells}; ask a smaller one")
+        names = [s.strip() for s in params.get("layers", "").split(",") if s.strip()] or list(g.layers)
+        bad = [s for s in names if s not in g.layers]
+        if bad:
+            raise QueryError(f"unknown layers {','.join(bad)}; available: {','.join(g.layers)}")
+        comp = params.get("compress", "none") or "none"
+        if comp not in ("none", "zstd"):
+            raise QueryError(f"compress={comp!r}: expected zstd or none")
+        w = window_of(g, x0, y0, x1, y1, names, self.unknown)
+        data = encode(w)
+        return zstandard.ZstdCompressor(level=3).compress(data) if comp == "zstd" else data
+
+    def status_extra(self) -> dict:
+        return {"voxels": len(self.builder.store), "builds": self.builds, "build_ms_last": round(self.build_ms_last, 2),
+                "grid_seq": self.seq - 1, "queries": self.queries, "ground_fits": self.builder.ground.fits,
+                "layers": list(LAYERS)}
+
+
+def make_service(cfg: TtaConfig, options: dict | None = None) -> GridPublisher:
+    return GridPublisher(cfg, options)

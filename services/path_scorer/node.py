@@ -1,0 +1,147 @@
+"""``tta run path_scorer``: grid + paths/candidates → paths/scores, plus the paths/score queryable.
+
+Inputs (latest-only): ``grid`` (tta.Grid/1, needs a ``density_kg_m2`` layer) and
+``paths_candidates`` (tta.PathCandidates/1, world frame). Every new grid and every new set of
+candidates is scored and published as ``paths/scores`` (tta.PathScores/1: alpha, swept mass,
+length, chosen, the paths echoed). When no candidates arrived within ``candidates_timeout_s`` the
+built-in ones from the grid's robot pose are used: ``builtin=fan`` (the paper's seven arcs,
+default) or ``builtin=lattice`` (``lattice_n`` two-stage arcs), ``builtin_length_m``,
+``builtin_poses``.
+
+Queryable ``tta/<robot>/paths/score``: the query payload is an encoded PathCandidates; the reply is
+its PathScores on the latest grid (an error reply for no grid, bad payload or bad paths).
+
+The robot profile (mass, footprint) is the candidates' ``robot_profile``; built-in candidates use the
+config's ``robot_profile``. Cells outside the grid count as ``unknown_kg_m2`` (default: the mass).
+Candidates that cannot be scored (empty, < 2 poses, zero length without yaw) are rejected and
+counted (``rejected``), with one WARNING line.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from common.codec import FrameError, decode
+from common.config import TtaConfig
+from common.frames import Grid, PathCandidates, PathScores, RobotProfile
+from common.service import Input, Output, QueryError, Service
+from services.path_scorer.candidates import lattice, paper_fan
+from services.path_scorer.scoring import Scores, score_paths
+from services.path_scorer.swept import prefix_sums
+
+
+class PathScorer(Service):
+    name = "path_scorer"
+
+    def __init__(self, cfg: TtaConfig, options: dict | None = None):
+        super().__init__(cfg, options)
+        o = self.options
+        self.inputs = {"grid": Input("grid", Grid, mode="latest"),
+                       "paths_candidates": Input("paths_candidates", PathCandidates, mode="latest")}
+        self.outputs = {"paths_scores": Output("paths_scores")}
+        self.queryables = {"paths_score": "paths_score"}
+        self.unknown = o.get("unknown_kg_m2")
+        self.candidates_timeout_s = float(o.get("candidates_timeout_s", 1.0))
+        self.builtin = str(o.get("builtin", "fan"))
+        if self.builtin not in ("fan", "lattice"):
+            raise ValueError(f"path_scorer builtin={self.builtin!r}: expected fan or lattice")
+        self.builtin_length_m = float(o.get("builtin_length_m", 6.0))
+        self.builtin_poses = int(o.get("builtin_poses", 56))
+        self.lattice_n = int(o.get("lattice_n", 200))
+        self.grid: Grid | None = None
+        self.prefix: np.ndarray | None = None
+        self.candidates: PathCandidates | None = None
+        self.candidates_t = 0.0
+        self.seq = 0
+        self.scored = 0
+        self.builtin_used = 0
+        self.score_ms_last = 0.0
+
+    # --- scoring --------------------------------------------------------------------------------
+    def _unknown(self, profile: RobotProfile) -> float:
+        return float(self.unknown) if self.unknown is not None else float(self.cfg.robot_profile.mass_kg)
+
+    def _score(self, paths: np.ndarray, n_poses, profile: RobotProfile) -> Scores:
+        g = self.grid
+        unknown = self._unknown(profile)
+        if self.prefix is None:
+            self.prefix = prefix_sums(g.layers["density_kg_m2"], unknown)
+        t0 = time.perf_counter()
+        sc = score_paths(paths, n_poses, g.layers["density_kg_m2"], g.origin_xy, g.resolution_m, profile,
+                         unknown_kg_m2=unknown, prefix=self.prefix)
+        self.score_ms_last = (time.perf_counter() - t0) * 1e3
+        self.scored += 1
+        return sc
+
+    def _frame(self, sc: Scores, paths: np.ndarray, cand_seq: int, stamp_ns: int) -> PathScores:
+        f = PathScores(robot=self.cfg.robot, seq=self.seq, stamp_ns=stamp_ns, frame_id="world", alpha=sc.alpha,
+                       swept_mass_kg=sc.swept_mass_kg, length_m=sc.length_m, chosen=sc.chosen,
+                       paths=np.ascontiguousarray(paths, np.float64), candidates_seq=cand_seq,
+                       grid_seq=self.grid.seq if self.grid is not None else -1)
+        self.seq += 1
+        return f
+
+    def _builtin(self) -> np.ndarray:
+        x, y, yaw = self.grid.robot_xy_yaw
+        if self.builtin == "lattice":
+            return lattice(x, y, yaw, self.lattice_n, self.builtin_length_m, self.builtin_poses)
+        return paper_fan(x, y, yaw, self.builtin_length_m, self.builtin_poses)
+
+    def _score_candidates(self, c: PathCandidates) -> PathScores:
+        try:
+            sc = self._score(c.paths, c.n_poses, c.robot_profile)
+        except ValueError as e:
+            raise FrameError(c.schema_id, "paths", str(e)) from None
+        return self._frame(sc, c.paths, c.seq, max(c.stamp_ns, self.grid.stamp_ns))
+
+    # --- runtime hooks --------------------------------------------------------------------------
+    def on_frame(self, input_name: str, frame) -> None:
+        if input_name == "grid":
+            if "density_kg_m2" not in frame.layers:
+                raise FrameError(frame.schema_id, "layers", f"no density_kg_m2 layer (has {','.join(frame.layers) or 'none'})")
+            self.grid = frame
+            self.prefix = None
+            fresh = self.candidates is not None and time.monotonic() - self.candidates_t < self.candidates_timeout_s
+            if fresh:
+                self.publish("paths_scores", self._score_candidates(self.candidates))
+            else:
+                paths = self._builtin()
+                sc = self._score(paths, None, self.cfg.robot_profile)
+                self.builtin_used += 1
+                self.publish("paths_scores", self._frame(sc, paths, -1, frame.stamp_ns))
+            return
+        self.candidates, self.candidates_t = None, 0.0
+        if self.grid is None:
+            self.candidates, self.candidates_t = frame, time.monotonic()  # scored when a grid comes
+            return
+        out = self._score_candidates(frame)  # raises FrameError (counted) for paths we cannot score
+        self.candidates, self.candidates_t = frame, time.monotonic()
+        self.publish("paths_scores", out)
+
+    def on_query(self, name: str, params: dict[str, str], payload: bytes | None) -> PathScores:
+        if self.grid is None:
+            raise QueryError("no grid yet: the path scorer has not received a grid")
+        if not payload:
+            raise QueryError("query payload must be an encoded tta.PathCandidates/1 frame")
+        try:
+            c = decode(payload, PathCandidates, robot=self.cfg.robot)
+        except FrameError as e:
+            raise QueryError(str(e)) from None
+        try:
+            sc = self._score(c.paths, c.n_poses, c.robot_profile)
+        except ValueError as e:
+            raise QueryError(f"{c.schema_id}.paths: {e}") from None
+        return self._frame(sc, c.paths, c.seq, max(c.stamp_ns, self.grid.stamp_ns))
+
+    def setup(self) -> None:
+        # compile (or load from cache) the span kernel before frames arrive
+        score_paths(paper_fan(0, 0, 0, 2.0, 4), None, np.zeros((4, 4), np.float32), np.zeros(2), 0.5, RobotProfile())
+
+    def status_extra(self) -> dict:
+        return {"scored": self.scored, "builtin_used": self.builtin_used, "score_ms_last": round(self.score_ms_last, 3),
+                "grid_seq": self.grid.seq if self.grid is not None else -1}
+
+
+def make_service(cfg: TtaConfig, options: dict | None = None) -> PathScorer:
+    return PathScorer(cfg, options)

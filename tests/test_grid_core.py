@@ -1,0 +1,108 @@
+"""Grid core on synthetic MapUpdates: sloped ground removed, obstacle column max taken, unknown = mass."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.codec import FrameError
+from common.frames import MapUpdate
+from services.grid_publisher.grid import GridBuilder, GridSettings, VoxelStore, fill_value
+
+VS = 0.1
+
+
+def update(ijk, density, seq=0, p_plants=None, class_id=None, evicted=None, full=False, vs=VS) -> MapUpdate:
+    ijk = np.asarray(ijk, np.int32).reshape(-1, 3)
+    m = len(ijk)
+    density = np.broadcast_to(np.asarray(density, np.float32), (m,)).copy()
+    return MapUpdate(robot="r1", seq=seq, stamp_ns=seq, frame_id="world", voxel_size_m=vs, ijk=ijk,
+                     hits=np.ones(m, np.uint32), density_max_kg_m2=density, density_mean_kg_m2=density,
+                     p_plants=np.broadcast_to(np.float32(0.5 if p_plants is None else p_plants), (m,)).copy(),
+                     class_id=np.broadcast_to(np.uint8(0 if class_id is None else class_id), (m,)).copy(),
+                     last_seen_ns=np.zeros(m, np.int64),
+                     evicted_ijk=np.zeros((0, 3), np.int32) if evicted is None else np.asarray(evicted, np.int32).reshape(-1, 3),
+                     class_names=["Grass", "Vegetation", "Track", "Building", "Pedestrian", "Obstacle", "Other"], full=full)
+
+
+def sloped_ground(x0, x1, y0, y1, slope_x=0.15, slope_y=-0.08, rng=None):
+    """Voxels of a sloped, slightly bumpy field: z = slope_x x + slope_y y (+ noise), world metres."""
+    i, j = np.meshgrid(np.arange(int(x0 / VS), int(x1 / VS)), np.arange(int(y0 / VS), int(y1 / VS)), indexing="ij")
+    x, y = (i.ravel() + 0.5) * VS, (j.ravel() + 0.5) * VS
+    z = slope_x * x + slope_y * y
+    if rng is not None:
+        z = z + rng.normal(scale=0.01, size=z.shape)
+    k = np.floor(z / VS).astype(int)
+    return np.stack([i.ravel(), j.ravel(), k], axis=1), x, y
+
+
+def test_sloped_ground_is_removed_an_obstacle_column_takes_its_max_and_unknown_is_the_mass():
+    rng = np.random.default_rng(0)
+    ground, gx, gy = sloped_ground(-8, 8, -8, 4, rng=rng)  # y in [4, 8) never observed
+    # a tree at (2.05, 1.05): a column from the ground to 3 m; trunk 2400, canopy above 1 m ignored
+    zg = 0.15 * 2.05 - 0.08 * 1.05
+    kg = int(np.floor(zg / VS))
+    col = np.array([[20, 10, k] for k in range(kg + 1, kg + 30)])
+    dens = np.where(np.arange(len(col)) < 5, 2400.0, 30.0)  # lower part solid, higher part lighter
+    dens[25:] = 9999.0  # canopy above the robot's height: must be ignored
+    grass = np.array([[-30, -20, int(np.floor((0.15 * -2.95 - 0.08 * -1.95) / VS)) + 2]])  # 15-25 cm above ground
+    b = GridBuilder(GridSettings(size_m=12.0, resolution_m=0.1, robot_height_m=1.5, unknown_kg_m2=250.0))
+    b.apply(update(ground, 0.0, seq=0, class_id=2))
+    b.apply(update(col, dens, seq=1, class_id=1, p_plants=0.9))
+    b.apply(update(grass, 20.0, seq=2, class_id=0, p_plants=0.95))
+    origin, L = b.build(np.array([0.0, 0.0]))
+    assert L["density_kg_m2"].shape == (120, 120)
+    np.testing.assert_allclose(origin, [-6.0, -6.0])
+
+    def cell(x, y):
+        return int(np.floor((y - origin[1]) / 0.1)), int(np.floor((x - origin[0]) / 0.1))
+
+    d = L["density_kg_m2"]
+    assert d[cell(2.05, 1.05)] == pytest.approx(2400.0)          # max of the column, canopy ignored
+    assert d[cell(-2.95, -1.95)] == pytest.approx(20.0)           # grass above the ground tolerance
+    assert L["class"][cell(2.05, 1.05)] == 1 and L["p_plants"][cell(-2.95, -1.95)] == pytest.approx(0.95)
+    assert 1.0 < L["max_height"][cell(2.05, 1.05)] <= 1.5 + VS
+    # every other observed cell is bare ground on the slope (ground removed at 15 % / 8 % slopes)
+    seen = L["known"] > 0
+    others = seen.copy()
+    others[cell(2.05, 1.05)] = others[cell(-2.95, -1.95)] = False
+    assert others.sum() > 0.9 * 120 * 100 and np.all(d[others] == 0.0)
+    assert np.all(L["class"][others] == 2)
+    # the unobserved band y >= 4 keeps the robot mass as density
+    r_unseen = cell(0.0, 5.0)[0]
+    assert np.all(d[r_unseen:, :] == 250.0) and np.all(L["known"][r_unseen:, :] == 0)
+    assert np.all(L["class"][r_unseen:, :] == -1)
+    # the ground model follows the slope
+    r, c = cell(-5.0, -5.0)
+    assert L["ground_z"][r, c] == pytest.approx(0.15 * -4.95 - 0.08 * -4.95, abs=0.06)
+
+
+def test_evictions_and_changes_are_applied_and_full_replaces_everything():
+    s = VoxelStore()
+    s.apply(update([[0, 0, 0], [1, 0, 0], [2, 0, 0]], [1.0, 2.0, 3.0]))
+    s.apply(update([[1, 0, 0]], [5.0], seq=1, evicted=[[2, 0, 0]]))
+    assert len(s) == 2 and dict(zip(map(tuple, s.ijk().tolist()), s.density_max.tolist())) == {(0, 0, 0): 1.0, (1, 0, 0): 5.0}
+    s.apply(update([[7, 7, 7]], [9.0], seq=2, full=True))
+    assert s.ijk().tolist() == [[7, 7, 7]]
+    with pytest.raises(FrameError, match="beyond"):
+        s.apply(update([[1 << 21, 0, 0]], [1.0], seq=3))
+    assert s.ijk().tolist() == [[7, 7, 7]]  # a refused update leaves the map as it was
+
+
+def test_an_evicted_obstacle_leaves_its_cell_and_a_tile_with_few_points_borrows_a_plane():
+    ground, _, _ = sloped_ground(0, 10, 0, 5, slope_x=0.1, slope_y=0.0)
+    b = GridBuilder(GridSettings(size_m=10.0, robot_height_m=1.0, unknown_kg_m2=300.0))
+    b.apply(update(ground, 0.0))
+    # a sparse tile at x in [10, 15): three columns only, on the same slope, plus a box 0.5 m up
+    sparse = np.array([[105, 10, int(np.floor(0.1 * 10.55 / VS))], [120, 20, int(np.floor(0.1 * 12.05 / VS))],
+                       [140, 30, int(np.floor(0.1 * 14.05 / VS))]])
+    box = np.array([[120, 12, int(np.floor((0.1 * 12.05 + 0.5) / VS))]])
+    b.apply(update(sparse, 0.0, seq=1))
+    b.apply(update(box, 2400.0, seq=2))
+    origin, L = b.build(np.array([10.0, 2.5]))
+    rc = (int(np.floor((1.25 - origin[1]) / 0.1)), int(np.floor((12.05 - origin[0]) / 0.1)))
+    assert L["density_kg_m2"][rc] == 2400.0
+    assert L["ground_z"][rc] == pytest.approx(0.1 * 12.05, abs=0.08)  # borrowed the neighbour's slope
+    b.apply(update(np.zeros((0, 3)), 0.0, seq=3, evicted=box))
+    _, L = b.build(np.array([10.0, 2.5]))
+    assert L["density_kg_m2"][rc] == 300.0 and L["known"][rc] == 0  # nothing observed there any more
+    assert fill_value("density_kg_m2", 300.0) == 300.0 and np.isnan(fill_value("ground_z", 300.0))
