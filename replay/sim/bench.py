@@ -64,11 +64,17 @@ def main(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "bench.mcap"
         clock.lap()
-        counts = write_frames(path, sc.frames(), sc.metadata())
+        marks: list[tuple[float, float]] = []  # (wall, cpu) after each scan is written
+        counts = write_frames(path, sc.frames(lambda k: marks.append((time.perf_counter(), time.process_time()))),
+                              sc.metadata())
         total = clock.lap()
         size = path.stat().st_size
     n = sc.n_scans
-    per_scan_wall, per_scan_cpu = (total[0] - truth[0]) / n, (total[1] - truth[1]) / n  # write_frames rebuilds the grid
+    if n > 1:  # steady-state per scan (frames() also rebuilds the truth grid before the first scan)
+        per_scan_wall = (marks[-1][0] - marks[0][0]) / (n - 1)
+        per_scan_cpu = (marks[-1][1] - marks[0][1]) / (n - 1)
+    else:
+        per_scan_wall, per_scan_cpu = total[0] - truth[0], total[1] - truth[1]
     result = {
         "seconds": args.seconds, "scans": n, "camera": sc.render_camera is not None, "objects": len(sc.scene.objects),
         "scene_build_s": {"wall": build[0], "cpu": build[1]},
@@ -78,7 +84,8 @@ def main(args: argparse.Namespace) -> int:
                            "rays": m.columns * m.channels},
         "camera_frame_ms": ({"mean": 1e3 * float(np.mean(cam_w)), "p95": 1e3 * float(np.percentile(cam_w, 95)),
                              "cpu_mean": 1e3 * camera[1] / n} if cam_w else None),
-        "recording": {"wall_s": total[0], "cpu_s": total[1], "bytes": size, "frames": sum(counts.values()),
+        "recording": {"wall_s": total[0], "cpu_s": total[1], "per_scan_wall_ms": 1e3 * per_scan_wall,
+                      "per_scan_cpu_ms": 1e3 * per_scan_cpu, "bytes": size, "frames": sum(counts.values()),
                       "mb_per_simulated_s": size / 1e6 / args.seconds},
         "extrapolated_20s": {"wall_s": build[0] + truth[0] + per_scan_wall * 200, "cpu_s": build[1] + truth[1] + per_scan_cpu * 200,
                              "file_mb": size / 1e6 / args.seconds * 20, "target_wall_s": 60.0},
