@@ -132,6 +132,18 @@ def test_kitti_folder_with_poses_times_and_calib_becomes_scans_and_lidar_poses(t
     np.testing.assert_allclose(poses[2].T_world_lidar[:3, 3], [1.0, 0, 0], atol=1e-12)
 
 
+def test_one_unreadable_kitti_scan_is_skipped_and_counted_and_poses_stay_with_their_scans(tmp_path):
+    clouds = kitti_folder(tmp_path / "seq", n=3)
+    (tmp_path / "seq" / "velodyne" / "000001.bin").write_bytes(b"\0" * 17)
+    sink = import_kitti(tmp_path / "seq", tmp_path / "k.mcap", "r1", progress=False)
+    assert sink.skipped == 1 and "000001.bin" in sink.first_error
+    got = frames_of(tmp_path / "k.mcap")
+    scans, poses = got["tta/r1/lidar/scan"], got["tta/r1/truth/pose"]
+    assert [s.seq for s in scans] == [0, 1] and [p.seq for p in poses] == [0, 1]
+    np.testing.assert_array_equal(scans[1].points[:5], clouds[2][:5, :3])
+    assert poses[1].T_world_lidar[2, 3] == 1.0 and poses[1].stamp_ns == scans[1].stamp_ns  # pose of file 2
+
+
 def test_pcd_ascii_fields_ring_and_time_are_taken_from_the_data(tmp_path):
     n = 50
     rng = np.random.default_rng(3)

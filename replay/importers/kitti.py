@@ -77,11 +77,12 @@ def read_calib_tr(path: Path) -> np.ndarray | None:
     return None
 
 
-def pose_frames(T: np.ndarray, stamps_ns: list[int], robot: str) -> Iterator[Pose]:
-    """Pose frames (``T_world_lidar``) for the first ``len(stamps_ns)`` poses of ``T``."""
-    for i, stamp in enumerate(stamps_ns):
+def pose_frames(T: np.ndarray, scans: list[tuple[int, int]], robot: str) -> Iterator[Pose]:
+    """Pose frames (``T_world_lidar``, consecutive seq) for the imported scans, given as
+    (index of the scan's pose in ``T``, scan stamp_ns)."""
+    for seq, (i, stamp) in enumerate(scans):
         try:
-            yield Pose(robot=robot, seq=i, stamp_ns=stamp, frame_id="world", T_world_lidar=T[i])
+            yield Pose(robot=robot, seq=seq, stamp_ns=stamp, frame_id="world", T_world_lidar=T[i])
         except ValueError as e:
             raise ValueError(f"pose {i}: {e}") from None
 
@@ -113,13 +114,21 @@ def import_kitti(root: str | Path, out: str | Path, robot: str, poses: str | Pat
         stamps = [int(round(i * 1e9 / rate_hz)) for i in range(len(files))]
     bar = progress_bar(progress, len(files), "kitti")
     with ImportSink(out, robot, importer="kitti", source=str(root)) as sink:
+        done: list[tuple[int, int]] = []
         for i, f in enumerate(files):
-            pts = read_bin(f)
-            sink.write("lidar_scan", build_scan(robot, i, stamps[i], pts[:, :3], sensor, intensity=pts[:, 3],
-                                                counts=sink.scan_counts))
             bar.update(1)
+            try:
+                pts = read_bin(f)
+                scan = build_scan(robot, sink.next_seq("lidar_scan"), stamps[i], pts[:, :3], sensor,
+                                  intensity=pts[:, 3], counts=sink.scan_counts)
+            except ValueError as e:
+                sink.skip(str(f), e)
+                continue
+            sink.write("lidar_scan", scan)
+            done.append((i, scan.stamp_ns))
+        sink.require_some()
         if T is not None:
-            for frame in pose_frames(T, stamps, robot):
+            for frame in pose_frames(T, done, robot):
                 sink.write("truth_pose", frame)
     bar.close()
     return sink

@@ -27,6 +27,20 @@ class ImportSink:
         self.written: Counter[str] = Counter()
         self.scan_counts = ScanCounts()
         self.out = str(out)
+        self.skipped = 0
+        self.first_error: str | None = None
+
+    def skip(self, what: str, error: Exception) -> None:
+        """Count an unreadable input (file, message) and log it; the import goes on without it."""
+        self.skipped += 1
+        self.first_error = self.first_error or f"{what}: {error}"
+        if self.skipped <= 20 or self.skipped % 100 == 0:
+            log.warning("skipped input=%s reason=%s total=%d", what, str(error).replace("\n", " "), self.skipped)
+
+    def require_some(self) -> None:
+        """Raise ValueError when inputs were skipped and nothing at all was imported."""
+        if not self.written and self.skipped:
+            raise ValueError(f"nothing imported, {self.skipped} unreadable input(s); first: {self.first_error}")
 
     def next_seq(self, topic: str) -> int:
         return self.written[self.keys.topic(topic)]
@@ -42,7 +56,8 @@ class ImportSink:
         self.writer.close()
 
     def summary_lines(self) -> list[str]:
-        lines = [f"imported out={self.out} messages={sum(self.written.values())} {self.scan_counts.line()}"]
+        lines = [f"imported out={self.out} messages={sum(self.written.values())} skipped={self.skipped} "
+                 f"{self.scan_counts.line()}"]
         lines += [f"  written key={k} messages={n}" for k, n in sorted(self.written.items())]
         return lines
 

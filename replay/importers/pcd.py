@@ -91,19 +91,25 @@ def import_pcd(root: str | Path, out: str | Path, robot: str, poses: str | Path 
     T = read_kitti_poses(Path(poses)) if poses else None
     if T is not None and len(T) < len(files):
         raise ValueError(f"{poses}: {len(T)} poses for {len(files)} scans")
-    stamps: list[int] = []
+    done: list[tuple[int, int]] = []  # (file index = pose index, stamp_ns) of the imported scans
     bar = progress_bar(progress, len(files), "pcd")
     with ImportSink(out, robot, importer="pcd", source=str(root)) as sink:
         for i, f in enumerate(files):
-            fields = read_fields(f)
-            scan = build_scan(robot, i, int(round(i * 1e9 / rate_hz)), fields["xyz"], sensor,
-                              intensity=pick_field(fields, INTENSITY_NAMES), times=pick_field(fields, TIME_NAMES),
-                              ring=pick_field(fields, RING_NAMES), counts=sink.scan_counts)
-            sink.write("lidar_scan", scan)
-            stamps.append(scan.stamp_ns)
             bar.update(1)
+            try:
+                fields = read_fields(f)
+                scan = build_scan(robot, sink.next_seq("lidar_scan"), int(round(i * 1e9 / rate_hz)), fields["xyz"],
+                                  sensor, intensity=pick_field(fields, INTENSITY_NAMES),
+                                  times=pick_field(fields, TIME_NAMES), ring=pick_field(fields, RING_NAMES),
+                                  counts=sink.scan_counts)
+            except ValueError as e:
+                sink.skip(str(f), e)
+                continue
+            sink.write("lidar_scan", scan)
+            done.append((i, scan.stamp_ns))
+        sink.require_some()
         if T is not None:
-            for frame in pose_frames(T, stamps, robot):
+            for frame in pose_frames(T, done, robot):
                 sink.write("truth_pose", frame)
     bar.close()
     return sink

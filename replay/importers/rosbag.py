@@ -146,8 +146,12 @@ def import_rosbag(bag: str | Path, out: str | Path, robot: str, lidar_topic: str
         info = None
         n = 0
         with ImportSink(out, robot, importer="rosbag", source=str(bag)) as sink:
-            for conn, _t, raw in reader.messages(connections=conns):
-                msg = reader.deserialize(raw, conn.msgtype)
+            for conn, t_ns, raw in reader.messages(connections=conns):
+                try:
+                    msg = reader.deserialize(raw, conn.msgtype)
+                except Exception as e:  # a damaged message: skip it, keep the rest
+                    sink.skip(f"{conn.topic}@{t_ns}", ValueError(f"cannot deserialize {conn.msgtype}: {e}"))
+                    continue
                 if conn.topic == camera_info_topic:
                     k, d = (msg.k, msg.d) if hasattr(msg, "k") else (msg.K, msg.D)  # ROS 2 / ROS 1 names
                     info = (np.asarray(k, np.float64).reshape(3, 3), np.asarray(d, np.float64).reshape(-1))
@@ -155,20 +159,23 @@ def import_rosbag(bag: str | Path, out: str | Path, robot: str, lidar_topic: str
                 if limit is not None and n >= limit:
                     break
                 n += 1
-                if conn.topic == lidar_topic:
-                    f = pointcloud2_fields(msg)
-                    scan = build_scan(robot, sink.next_seq("lidar_scan"), stamp_ns(msg.header), f["xyz"], sensor,
-                                      intensity=pick_field(f, INTENSITY_NAMES), times=pick_field(f, TIME_NAMES),
-                                      ring=pick_field(f, RING_NAMES), counts=sink.scan_counts)
-                    sink.write("lidar_scan", scan)
-                else:
-                    topic_rgb = sink.next_seq("camera_rgb")
-                    topic_raw = sink.next_seq("camera_raw")
-                    enc = str(msg.encoding).lower()
-                    seq = topic_rgb if enc in COLOUR else topic_raw
-                    topic, frame = image_frame(msg, robot, seq, info, T, exposure_s, gain)
-                    sink.write(topic, frame)
                 bar.update(1)
+                try:
+                    if conn.topic == lidar_topic:
+                        f = pointcloud2_fields(msg)
+                        topic = "lidar_scan"
+                        frame = build_scan(robot, sink.next_seq(topic), stamp_ns(msg.header), f["xyz"], sensor,
+                                           intensity=pick_field(f, INTENSITY_NAMES), times=pick_field(f, TIME_NAMES),
+                                           ring=pick_field(f, RING_NAMES), counts=sink.scan_counts)
+                    else:
+                        colour = str(msg.encoding).lower() in COLOUR
+                        seq = sink.next_seq("camera_rgb" if colour else "camera_raw")
+                        topic, frame = image_frame(msg, robot, seq, info, T, exposure_s, gain)
+                except ValueError as e:
+                    sink.skip(f"{conn.topic}@{t_ns}", e)
+                    continue
+                sink.write(topic, frame)
+            sink.require_some()
         bar.close()
     finally:
         reader.close()
