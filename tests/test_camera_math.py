@@ -81,6 +81,7 @@ def test_demosaic_radiometry_recover_a_linear_intensity_field_at_the_superpixel_
     ramp = lambda c, x, y: 0.05 + 0.01 * c + 0.002 * x + 0.002 * y  # noqa: E731 - linear: bilinear is exact
     raw = synthetic_raw(p, ramp, exposure_s=0.008, gain=2.0)  # 4× the reference exposure: normalised away
     i, sat = CubePipeline(p).intensities(raw, 0.008, 2.0)
+    i = i.transpose(1, 2, 0)
     h, w = p.grid_shape
     jj, ii = np.meshgrid(np.arange(w), np.arange(h))
     want = np.stack([ramp(c, jj, ii) for c in range(8)], axis=-1)

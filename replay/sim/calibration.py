@@ -335,10 +335,12 @@ def _seqs(a: int, b: int) -> str:
 
 
 def write_calibration(out: str | Path, profile: CameraProfile | None = None, seed: int = 7, robot: str = "r1",
-                      n_intrinsic: int = 16, n_extrinsic: int = 10, n_spectral: int = 5, n_validation: int = 3,
+                      n_intrinsic: int = 24, n_extrinsic: int = 14, n_spectral: int = 5, n_validation: int = 3,
                       intrinsic_board: Board = Board(9, 6, 0.025, 0.02),
-                      extrinsic_board: Board = Board(7, 5, 0.1, 0.06), progress=None) -> dict:
-    """Write the calibration recording and its truth files; returns a summary dict."""
+                      extrinsic_board: Board = Board(7, 5, 0.1, 0.06), intrinsic_tilt_deg: float = 45.0,
+                      progress=None, truth_stem: str | Path | None = None) -> dict:
+    """Write the calibration recording and its truth files (``<truth_stem>_truth.toml``,
+    ``<truth_stem>_target.json``; default: beside ``out``, same stem); returns a summary dict."""
     from replay.recording import RecordingWriter
     from replay.sim.camera import ideal_M, render_camera_frames, sensor_responses, true_band_reflectance
 
@@ -373,10 +375,11 @@ def write_calibration(out: str | Path, profile: CameraProfile | None = None, see
             stamp += dt
 
         s0 = seq
-        for T in sample_board_poses(intrinsic_board, profile, rng, n_intrinsic, (0.32, 0.6), 35.0, T_world_cam):
+        for T in sample_board_poses(intrinsic_board, profile, rng, n_intrinsic, (0.45, 0.9), intrinsic_tilt_deg,
+                                    T_world_cam, spread=0.95):
             emit_camera(board_scene(intrinsic_board, T_world_cam @ T), "intrinsics", T, rays_per_cell=3)
         s1 = seq
-        for T in sample_board_poses(extrinsic_board, profile, rng, n_extrinsic, (2.0, 3.6), 30.0, T_world_cam, 0.5):
+        for T in sample_board_poses(extrinsic_board, profile, rng, n_extrinsic, (1.6, 3.0), 30.0, T_world_cam, 0.6):
             scene = board_scene(extrinsic_board, T_world_cam @ T)
             scan, obj = static_scan(scene, T_world_lidar, rng, robot, seq, stamp)
             rec.write(keys.topic("lidar_scan"), scan)
@@ -420,11 +423,14 @@ def write_calibration(out: str | Path, profile: CameraProfile | None = None, see
                                          "spectral": _seqs(s2, s3), "validation": _seqs(s3, s4),
                                          "board_intrinsics": intrinsic_board.spec,
                                          "board_extrinsics": extrinsic_board.spec, "camera": profile.camera})
-    truth_toml = truth_profile.to_toml(out.with_name(out.stem + "_truth.toml"))
-    target_json = out.with_name(out.stem + "_target.json")
+    stem = Path(truth_stem) if truth_stem else out.with_name(out.stem)
+    truth_toml = truth_profile.to_toml(stem.with_name(stem.name + "_truth.toml"))
+    target_json = stem.with_name(stem.name + "_target.json")
     target_json.write_text(json.dumps(target))
     return {"recording": str(out), "truth": str(truth_toml), "target": str(target_json), "frames": seq,
             "views": {"intrinsics": s1 - s0, "extrinsics": s2 - s1, "spectral": s3 - s2, "validation": s4 - s3},
+            "counts": {keys.topic("camera_raw"): seq, keys.topic("camera_rgb"): seq,
+                       keys.topic("lidar_scan"): s2 - s1, keys.topic("truth_scene"): 1},
             "lidar_board_points": [v.get("lidar_board_points") for v in views if v["kind"] == "extrinsics"]}
 
 
@@ -438,4 +444,46 @@ def read_truth(recording: str | Path) -> dict:
     raise ValueError(f"{recording}: no truth/scene frame (not a calibration recording?)")
 
 
-__all__ = ["Board", "MeshScene", "write_calibration", "read_truth", "parse_board", "static_scan", "asdict"]
+class CalibrationScenario:
+    """``tta sim --scenario calibration --out calib.mcap [--seed N] [--camera-profile P]``:
+    :func:`write_calibration` behind the scenario interface of ``replay.sim.scenarios``."""
+
+    def __init__(self, params):
+        self.params = params
+        self.profile = CameraProfile.from_toml(params.camera_profile) if params.camera_profile else default_profile()
+        load_muufl()  # missing spectra: fail before anything is written
+
+    def write(self, path: Path, progress=None) -> dict:
+        path = Path(path)
+        name = path.name[: -len(".part")] if path.name.endswith(".part") else path.name
+        stem = path.with_name(name[: -len(".mcap")] if name.endswith(".mcap") else name)
+        r = write_calibration(path, self.profile, seed=self.params.seed, robot=self.params.robot, truth_stem=stem)
+        return r["counts"]
+
+    def preview(self, path: Path) -> None:
+        """Grey images of one view of each step (intrinsics, extrinsics, spectral target, validation)."""
+        import cv2
+
+        from services.camera_calibration.intrinsics import grey_image, to_uint8
+
+        rng = np.random.default_rng(self.params.seed)
+        p = self.profile
+        T_wl = make_T(None, (0.0, 0.0, LIDAR_HEIGHT_M))
+        T_wc = T_wl @ inv_T(p.T_array())
+        from replay.sim.camera import render_camera_frames
+
+        scenes = [board_scene(Board(9, 6, 0.025, 0.02), T_wc @ sample_board_poses(Board(9, 6, 0.025, 0.02), p, rng, 1,
+                                                                                   (0.45, 0.9), 30.0, T_wc)[0]),
+                  board_scene(Board(7, 5, 0.1, 0.06), T_wc @ sample_board_poses(Board(7, 5, 0.1, 0.06), p, rng, 1,
+                                                                                 (1.6, 3.0), 30.0, T_wc)[0])]
+        for val in (False, True):
+            ps = target_patches(validation=val)
+            c = np.array([q.centre_xy for q in ps]).mean(0)
+            scenes.append(target_scene(ps, T_wc @ _T_cam_board(np.array([*c, 0.0]), np.array([0.0, 0.0, 1.3]), (0, 0, 0))))
+        ims = [to_uint8(grey_image(render_camera_frames(s, T_wl, p, rng, "r1", 0, 0, with_rgb=False)[0][1].mosaic, p))
+               for s in scenes]
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(path), np.vstack([np.hstack(ims[:2]), np.hstack(ims[2:])]))
+
+
+__all__ = ["Board", "CalibrationScenario", "MeshScene", "write_calibration", "read_truth", "parse_board", "static_scan", "asdict"]

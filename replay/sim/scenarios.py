@@ -223,7 +223,7 @@ SCENARIOS: dict[str, Callable[[SimParams], Scenario]] = {
 
 # --- other scenarios register here, one line each ------------------------------------------------
 # the camera engineer's calibration sequences (replay/sim/calibration.py):
-# from replay.sim.calibration import CalibrationScenario; SCENARIOS["calibration"] = CalibrationScenario
+from replay.sim.calibration import CalibrationScenario; SCENARIOS["calibration"] = CalibrationScenario  # noqa: E402, E702
 
 
 def make_scenario(params: SimParams) -> Scenario:

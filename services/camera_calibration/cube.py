@@ -49,16 +49,16 @@ class CubePipeline:
         self.distortion = np.zeros(5)
 
     def intensities(self, raw: np.ndarray, exposure_s: float, gain: float) -> tuple[np.ndarray, np.ndarray]:
-        """Undistorted, aligned band intensities (h, w, B) float32 and the raw saturation map (h, w)."""
+        """Undistorted, aligned band intensities (B, h, w) float32 (planar) and the raw saturation map (h, w)."""
         p = self.profile
         planes = split_planes(raw, p)[: self.B]
         sat = (planes >= p.saturation_dn).any(axis=0)
         k = np.float32(exposure_factor(exposure_s, gain, p))
         norm = (planes.astype(np.float32) - self.dark) * (self.gains * k)
         h, w = self.shape
-        out = np.empty((h, w, self.B), np.float32)
+        out = np.empty((self.B, h, w), np.float32)
         for b in range(self.B):
-            out[:, :, b] = cv2.remap(norm[b], self.maps[b][0], self.maps[b][1], cv2.INTER_LINEAR,
+            out[b] = cv2.remap(norm[b], self.maps[b][0], self.maps[b][1], cv2.INTER_LINEAR,
                                      borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         return out, sat
 
@@ -66,9 +66,12 @@ class CubePipeline:
         check_mosaic(raw, self.profile, bit_depth)
         i, sat = self.intensities(raw, exposure_s, gain)
         h, w = self.shape
-        r = (i.reshape(-1, self.B) @ self.Mt + self.offset).reshape(h, w, self.B)
+        # einsum without BLAS: a (h·w × 8)·(8 × 8) product is memory-bound, and OpenBLAS threads
+        # contending on a loaded machine made the BLAS path 10× slower (measured)
+        r = np.einsum("chw,cb->hwb", i, self.Mt, optimize=False)
+        r += self.offset
         sat_u = cv2.remap(sat.view(np.uint8), self.centre_maps[0], self.centre_maps[1], cv2.INTER_LINEAR,
                           borderMode=cv2.BORDER_CONSTANT, borderValue=1)
-        dark = (i < self.profile.dark_margin).all(axis=2)
+        dark = (i < self.profile.dark_margin).all(axis=0)
         valid = self.inside & (sat_u == 0) & ~dark
         return CubeResult(r, valid, float(sat.mean()), float(dark.mean()))
