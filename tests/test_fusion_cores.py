@@ -115,3 +115,27 @@ def test_bilinear_sampling_interpolates_and_an_invalid_neighbour_removes_the_sam
     np.testing.assert_allclose(s[:, 0], [4 * 0.5 + 1.5, 4 + 2.25], atol=1e-6)
     valid[1, 2] = False
     assert bilinear_sample(img, uv, valid)[1].tolist() == [False, False]
+
+
+def test_truth_score_matches_clouds_to_labels_by_scan_seq_and_scores_only_points_with_spectrum(tmp_path):
+    from common.frames import DensityCloud, PointLabels
+    from replay.recording import RecordingWriter
+    from services.fusion.truth_score import score_recording
+
+    names = [c.name for c in PAPER_CLASSES]
+    prob = np.zeros((4, 7), np.float32)
+    prob[[0, 2], 0] = 1.0   # called Grass
+    prob[[1, 3], 2] = 1.0   # called Track
+    cloud = DensityCloud(robot="r1", seq=0, stamp_ns=5, frame_id="lidar", points=np.zeros((4, 3), np.float32),
+                         density_kg_m2=np.zeros(4, np.float32), class_prob=prob, class_names=names,
+                         index=np.zeros(4, np.float32), in_fov=np.array([True, True, True, False]),
+                         T_world_lidar=np.eye(4), scan_seq=9)
+    truth = PointLabels(robot="r1", seq=0, stamp_ns=5, frame_id="lidar", labels=np.array([0, 2, 4, 0], np.uint8),
+                        class_names=names, scan_seq=9)
+    with RecordingWriter(tmp_path / "r.mcap") as w:
+        w.write("tta/r1/fusion/cloud", cloud)
+        w.write("tta/r1/truth/labels", truth)
+    r = score_recording(tmp_path / "r.mcap")
+    assert r["scans"] == 1 and r["points_with_spectrum"] == 3 and r["points"] == 4
+    assert r["precision"] == pytest.approx(0.5) and r["recall"] == pytest.approx(1.0)
+    assert r["fp_rate_by_class"] == {"Track": 0.0, "Pedestrian": 1.0}

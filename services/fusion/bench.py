@@ -37,6 +37,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--repeat", type=int, default=3, help="timing runs per metric (best is reported)")
     p.add_argument("--fusion-rate", action="store_true", help="time the fusion of 64k-point scans")
     p.add_argument("--no-sentinel", action="store_true", help="skip the Sentinel-2 patch")
+    p.add_argument("--score-recording", default=None, metavar="REC.mcap",
+                   help="only score a recording of the live pipeline (fusion/cloud + truth/labels)")
 
 
 def scores(pred: np.ndarray, truth: np.ndarray) -> dict:
@@ -241,6 +243,15 @@ def main(args: argparse.Namespace) -> int:
     from services.fusion.segmentation import DEFAULT_MODEL
 
     t0 = time.perf_counter()
+    if args.score_recording:
+        from services.fusion.truth_score import score_recording
+
+        r = score_recording(args.score_recording)
+        print_table(f"fusion/cloud vs truth/labels: {r['scans']} scans, {r['points_with_spectrum']}/{r['points']} "
+                    f"points with a spectrum ({args.score_recording})", {r["metric"]: {**r, "ms": float("nan")}})
+        print(f"  fp_rate_by_class: {r['fp_rate_by_class']}")
+        write_json(args.json, {"recording": args.score_recording, "truth": r})
+        return 0
     if args.data:
         ds = LabelledSet.load(args.data)
         source = args.data
