@@ -10,6 +10,7 @@ is written; the file appears only when complete.
 from __future__ import annotations
 
 import argparse
+import inspect
 import logging
 import os
 import sys
@@ -59,11 +60,9 @@ def main(args: argparse.Namespace) -> int:
     out = Path(args.out)
     part = out.with_name(out.name + ".part")
     progress = _progress(getattr(scenario, "n_scans", 0))
+    takes_progress = "progress" in inspect.signature(scenario.write).parameters
     try:
-        try:
-            counts = scenario.write(part, progress=progress)
-        except TypeError:  # scenarios without progress reporting
-            counts = scenario.write(part)
+        counts = scenario.write(part, progress=progress) if takes_progress else scenario.write(part)
         os.replace(part, out)
     finally:
         progress.close()
