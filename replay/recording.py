@@ -225,11 +225,24 @@ class RecordingReader:
                 except StopIteration:
                     return
                 except Exception as e:  # a damaged chunk behind a valid index
-                    self._stop(None, f"{type(e).__name__}: {e}")
+                    self._stop(self._first_bad_chunk(), f"{type(e).__name__}: {e}")
                     return
                 self.report.messages += 1
                 yield RecordedMessage(channel.topic, schema.name if schema else "", m.log_time, m.publish_time,
                                       bytes(m.data))
+
+    def _first_bad_chunk(self) -> int | None:
+        """Offset of the first chunk (in file order) that does not read back with a valid CRC."""
+        from mcap.data_stream import ReadDataStream
+
+        with open(self.path, "rb") as f:
+            for ci in sorted(self._summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+                try:
+                    f.seek(ci.chunk_start_offset + 1 + 8)
+                    breakup_chunk(Chunk.read(ReadDataStream(f)), validate_crc=True)
+                except Exception:
+                    return ci.chunk_start_offset
+        return None
 
     def _stop(self, offset: int | None, reason: str) -> None:
         self.report.complete = False

@@ -131,6 +131,20 @@ def test_replay_of_a_truncated_file_replays_the_readable_part_and_says_where_it_
     assert [(k, d) for k, _, _, d in content(got)] == [(m.key, m.data) for m in readable] == items[: len(readable)]
 
 
+def test_a_corrupted_chunk_behind_a_valid_index_stops_the_read_at_that_chunk(tmp_path):
+    f = tmp_path / "c.mcap"
+    items = frames(30)
+    write_file(f, items, chunk_size=40_000)
+    data = bytearray(f.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    f.write_bytes(bytes(data))
+    reader = RecordingReader(f)
+    got = list(reader)
+    assert reader.indexed and not reader.report.complete and "crc" in reader.report.reason.lower()
+    assert 0 < len(got) < len(items) and [(m.key, m.data) for m in got] == items[: len(got)]
+    assert 0 < reader.report.stopped_at_byte <= len(data) // 2
+
+
 def test_a_killed_recorder_leaves_a_file_whose_finished_chunks_replay(spawn, session, router, tmp_path):
     out = tmp_path / "k.mcap"
     rec = spawn("record", str(out), "--keys", "tta/r1/lidar/scan")
