@@ -290,12 +290,31 @@ def test_recording_holds_scans_truth_and_camera_and_is_byte_identical_for_a_seed
     (["--camera-hfov-deg", "200"], "camera_hfov_deg"),
     (["--seconds", "500"], "track is"),
     (["--seconds", "0"], "seconds"),
+    (["--lidar-rate", "50"], "lidar_rate_hz"),
+    (["--out", "x.bag"], "must end in .mcap"),
 ])
 def test_bad_parameters_exit_2_before_anything_is_written(tmp_path, caplog, args, says):
     out = tmp_path / "x.mcap"
-    assert _sim([*args, "--out", str(out)], tmp_path) == 2
-    assert not out.exists() and not list(tmp_path.iterdir())
+    args = [a if a != "x.bag" else str(tmp_path / a) for a in args]
+    assert _sim([*args, "--out", str(out)] if "--out" not in args else args, tmp_path) == 2
+    assert not list(tmp_path.iterdir())
     assert says in caplog.text
+
+
+def test_preview_draws_the_scene_from_above_without_a_recording(tmp_path):
+    png = tmp_path / "park.png"
+    assert _sim(["--seconds", "5", "--preview", str(png)], tmp_path) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
+    assert [p.name for p in tmp_path.iterdir()] == ["park.png"]
+
+
+def test_20_hz_sweeps_have_half_the_columns(park):
+    from replay.sim.lidar import XT32
+    from replay.sim.scenarios import SimParams
+
+    p = SimParams(lidar_rate_hz=20.0)
+    m = XT32(columns=p.columns, rate_hz=p.lidar_rate_hz)
+    assert m.columns == 1000 and m.column_times_s()[-1] < 0.05 and m.directions().shape == (1000, 32, 3)
 
 
 def test_missing_spectra_exit_2_with_a_clear_message(tmp_path):
