@@ -139,3 +139,20 @@ def test_truth_score_matches_clouds_to_labels_by_scan_seq_and_scores_only_points
     assert r["scans"] == 1 and r["points_with_spectrum"] == 3 and r["points"] == 4
     assert r["precision"] == pytest.approx(0.5) and r["recall"] == pytest.approx(1.0)
     assert r["fp_rate_by_class"] == {"Track": 0.0, "Pedestrian": 1.0}
+
+
+@pytest.mark.parametrize("metric", METRICS)
+def test_segmenter_runs_every_metric_on_camera_bands_and_calls_leaves_plants(metric):
+    from services.fusion.segmentation import Segmenter
+
+    wl = np.array([550, 590, 630, 670, 710, 750, 790, 830], np.float32)
+    leaf = np.array([0.055, 0.045, 0.037, 0.084, 0.236, 0.339, 0.361, 0.375], np.float32)
+    road = np.array([0.198, 0.205, 0.208, 0.213, 0.22, 0.225, 0.227, 0.228], np.float32)
+    rng = np.random.default_rng(1)
+    spec = np.concatenate([np.tile(leaf, (300, 1)), np.tile(road, (300, 1))]) * rng.uniform(0.9, 1.1, (600, 1))
+    seg = Segmenter(list(PAPER_CLASSES), metric=metric)
+    r = seg.run(spec.astype(np.float32), wl)
+    assert r.index.shape == (600,) and r.ok.all() and np.isfinite(r.threshold)
+    p_plants = r.class_prob[:, :2].sum(axis=1)
+    if metric in ("ndvi", "sa", "ed", "bc", "evi", "gli", "exg", "exgr"):
+        assert (p_plants[:300] > 0.5).all() and (p_plants[300:] < 0.5).all()

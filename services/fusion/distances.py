@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-CHUNK_ROWS = 1 << 16
+CHUNK_ROWS = 1 << 13
 
 
 def _prep(spectra: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

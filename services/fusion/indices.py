@@ -80,48 +80,47 @@ def rgbvi(r: np.ndarray, g: np.ndarray, b: np.ndarray) -> np.ndarray:
     return normalized_difference(np.square(g, dtype=np.float32), np.multiply(b, r, dtype=np.float32))
 
 
-def _chromatic(r: np.ndarray, g: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Chromatic coordinates r, g, b = R/(R+G+B), … (NaN where the sum is 0)."""
+def _over_sum(num: np.ndarray, r: np.ndarray, g: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """num / (R + G + B) in place: the chromatic-coordinate indices are linear in R, G, B over their sum."""
     s = np.add(r, g, dtype=np.float32)
     s += b
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = np.divide(np.float32(1.0), s, out=s)
-        return r * inv, g * inv, b * inv
+    return _ratio(num, s)
 
 
 def exg(r: np.ndarray, g: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """ExG = 2g − r − b on chromatic coordinates."""
-    rn, gn, bn = _chromatic(r, g, b)
-    gn *= 2.0
-    gn -= rn
-    gn -= bn
-    return gn
+    """ExG = 2g − r − b on chromatic coordinates (r = R/(R+G+B), …) = (2G − R − B)/(R + G + B)."""
+    num = np.multiply(g, 2.0, dtype=np.float32)
+    num -= r
+    num -= b
+    return _over_sum(num, r, g, b)
 
 
 def exr(r: np.ndarray, g: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """ExR = 1.4r − g on chromatic coordinates (Plants low)."""
-    rn, gn, _ = _chromatic(r, g, b)
-    rn *= 1.4
-    rn -= gn
-    return rn
+    """ExR = 1.4r − g on chromatic coordinates = (1.4R − G)/(R + G + B) (Plants low)."""
+    num = np.multiply(r, 1.4, dtype=np.float32)
+    num -= g
+    return _over_sum(num, r, g, b)
 
 
 def exgr(r: np.ndarray, g: np.ndarray, b: np.ndarray) -> np.ndarray:
     """ExGR = ExG − ExR = 3g − 2.4r − b on chromatic coordinates."""
-    rn, gn, bn = _chromatic(r, g, b)
-    gn *= 3.0
-    rn *= 2.4
-    gn -= rn
-    gn -= bn
-    return gn
+    num = np.multiply(g, 3.0, dtype=np.float32)
+    num -= np.multiply(r, 2.4, dtype=np.float32)
+    num -= b
+    return _over_sum(num, r, g, b)
 
 
 def veg(r: np.ndarray, g: np.ndarray, b: np.ndarray, a: float = 0.667) -> np.ndarray:
     """VEG = G / (R^a · B^(1−a)), a = 0.667."""
     with np.errstate(divide="ignore", invalid="ignore"):
-        den = np.power(r, a, dtype=np.float32)
-        den *= np.power(b, 1.0 - a, dtype=np.float32)
-        return np.divide(g, den, dtype=np.float32)
+        # R^a B^(1−a) = exp(a ln R + (1−a) ln B): two logs and one exp instead of two powers
+        ln = np.log(r, dtype=np.float32)
+        ln *= a
+        lb = np.log(b, dtype=np.float32)
+        lb *= 1.0 - a
+        ln += lb
+        np.exp(ln, out=ln)
+        return np.divide(g, ln, out=ln)
 
 
 def evi(nir: np.ndarray, red: np.ndarray, blue: np.ndarray) -> np.ndarray:
