@@ -83,7 +83,7 @@ def aggregate(points_world: np.ndarray, density_kg_m2: np.ndarray, p_plants: np.
     """Group one cloud's points (N, 3) world metres by voxel: one sort and ``reduceat`` per column."""
     ijk = np.floor(np.asarray(points_world, np.float64) / voxel_size_m).astype(np.int64)
     keys = pack_ijk(ijk)
-    order = np.argsort(keys, kind="stable")
+    order = np.argsort(keys)  # any order within a voxel: the reductions are order-free
     ks = keys[order]
     if len(ks) == 0:
         C = class_prob.shape[1]

@@ -1,0 +1,199 @@
+"""Odometry benchmark: KISS-ICP trajectory against the truth, and its rate.
+
+``--recording park.mcap``: every ``lidar/scan`` through :class:`LidarOdometry` (the core, as the
+service runs it), compared with ``truth/pose`` (true T_world_lidar at each sweep start). Reported:
+``ate_m`` (RMSE of positions after a rigid Umeyama alignment), ``ate_first_m`` (aligned on the first
+pose only), ``drift_pct`` (KITTI-style relative translation error, % of distance, averaged over all
+segments of ``--segments`` metres), ``rot_drift_deg_m``, ``hz`` (scans per second of registration
+time), points per scan, degenerate scans.
+``--ouster``: the 3 real Ouster OS1-128 frames of ../shared/data/lidar/ouster_os1_128 against the
+poses shipped with them (relative motion per frame pair, metres; the derived .npy frames carry no
+per-point times, so no deskewing).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from common.cmd_bench import write_json
+from common.codec import decode
+from common.frames import LidarScan, Pose
+from common.geometry import inv_T, rotation_angle_deg
+from common.keys import Keys
+from services.lidar_odometry.odometry import LidarOdometry, OdometryConfig, OdometryResult
+
+OUSTER = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "lidar" / "ouster_os1_128"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--recording", default=None, help="MCAP with lidar/scan and truth/pose (tta sim --scenario park)")
+    p.add_argument("--ouster", action="store_true", help="also run the real Ouster OS1-128 frames")
+    p.add_argument("--robot", dest="bench_robot", default="r1")
+    p.add_argument("--max-range", type=float, default=100.0, help="metres (voxel = max range / 100)")
+    p.add_argument("--voxel", type=float, default=None, help="KISS-ICP voxel size, metres")
+    p.add_argument("--no-deskew", action="store_true")
+    p.add_argument("--segments", default="5,10,20", help="segment lengths for the drift, metres")
+    p.add_argument("--limit", type=int, default=0, help="use only the first N scans")
+
+
+# --- metrics ------------------------------------------------------------------------------------
+
+
+def umeyama_rigid(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """4×4 rigid T minimising Σ‖T·src_i − dst_i‖² (Umeyama 1991, no scale); (N, 3) metres."""
+    ms, md = src.mean(0), dst.mean(0)
+    U, _, Vt = np.linalg.svd((dst - md).T @ (src - ms))
+    S = np.eye(3)
+    S[2, 2] = np.sign(np.linalg.det(U @ Vt))
+    R = U @ S @ Vt
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, md - R @ ms
+    return T
+
+
+def ate_m(gt: np.ndarray, est: np.ndarray) -> tuple[float, float]:
+    """(RMSE after rigid alignment, RMSE with the first poses aligned), metres; (N, 4, 4) poses."""
+    T = umeyama_rigid(est[:, :3, 3], gt[:, :3, 3])
+    aligned = est[:, :3, 3] @ T[:3, :3].T + T[:3, 3]
+    rmse = float(np.sqrt(np.mean(np.sum((aligned - gt[:, :3, 3]) ** 2, axis=1))))
+    first = np.einsum("ij,njk->nik", gt[0] @ inv_T(est[0]), est)
+    rmse_first = float(np.sqrt(np.mean(np.sum((first[:, :3, 3] - gt[:, :3, 3]) ** 2, axis=1))))
+    return rmse, rmse_first
+
+
+def relative_drift(gt: np.ndarray, est: np.ndarray, lengths_m: list[float]) -> tuple[float, float, int]:
+    """KITTI-style drift: over every segment (start i, first j with path length ≥ L), the translation
+    error of the relative motion, % of L, and the rotation error, deg/m; averaged. Returns
+    (drift %, rotation deg/m, segments)."""
+    step = np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1)
+    dist = np.concatenate([[0.0], np.cumsum(step)])
+    t_err, r_err = [], []
+    for L in lengths_m:
+        for i in range(len(gt)):
+            j = int(np.searchsorted(dist, dist[i] + L))
+            if j >= len(gt):
+                break
+            rel_gt = inv_T(gt[i]) @ gt[j]
+            rel_est = inv_T(est[i]) @ est[j]
+            E = inv_T(rel_gt) @ rel_est
+            t_err.append(np.linalg.norm(E[:3, 3]) / L)
+            r_err.append(rotation_angle_deg(E[:3, :3]) / L)
+    if not t_err:
+        return float("nan"), float("nan"), 0
+    return 100.0 * float(np.mean(t_err)), float(np.mean(r_err)), len(t_err)
+
+
+# --- runs ---------------------------------------------------------------------------------------
+
+
+def _config(args) -> OdometryConfig:
+    return OdometryConfig(max_range_m=args.max_range, voxel_size_m=args.voxel, deskew=not args.no_deskew)
+
+
+def run_recording(args) -> dict:
+    from replay.recording import read_recording
+
+    keys = Keys(args.bench_robot)
+    scans, truth = {}, {}
+    for m in read_recording(args.recording, [keys.topic("lidar_scan"), keys.topic("truth_pose")]):
+        if m.key == keys.topic("truth_pose"):
+            p = decode(m.data, Pose)
+            truth[p.seq] = p.T_world_lidar
+        else:
+            s = decode(m.data, LidarScan)
+            scans[s.seq] = s
+        if args.limit and len(scans) >= args.limit and len(truth) >= args.limit:
+            break
+    seqs = sorted(set(scans) & set(truth))
+    if args.limit:
+        seqs = seqs[: args.limit]
+    if len(seqs) < 3:
+        raise ValueError(f"{args.recording}: needs lidar/scan and truth/pose frames (found {len(seqs)} pairs)")
+    odo = LidarOdometry(_config(args))
+    est, gt, times, npts, degenerate = [], [], [], [], 0
+    for i, q in enumerate(seqs):
+        s = scans[q]
+        t0 = time.perf_counter()
+        r = odo.register(s.points, s.point_time_s, s.stamp_ns, s.seq)
+        times.append(time.perf_counter() - t0)
+        if not isinstance(r, OdometryResult):
+            continue
+        est.append(r.T_world_lidar)
+        gt.append(truth[q])
+        npts.append(len(s.points))
+        degenerate += int(r.degeneracy.degenerate)
+        if i % 50 == 0:
+            print(f"  scan {i}/{len(seqs)} {1 / np.mean(times):.1f} Hz", flush=True)
+    est, gt = np.array(est), np.array(gt)
+    gt_rel = np.einsum("ij,njk->nik", inv_T(gt[0]), gt)  # truth in the first LiDAR frame, like the estimate
+    ate, ate_first = ate_m(gt_rel, est)
+    lengths = [float(x) for x in args.segments.split(",")]
+    drift, rot, nseg = relative_drift(gt_rel, est, lengths)
+    dist = float(np.sum(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1)))
+    end_err = float(np.linalg.norm(est[-1, :3, 3] - gt_rel[-1, :3, 3]))
+    t = np.array(times)
+    return {"frames": len(est), "hz": float(len(t) / t.sum()), "ms_p50": float(np.median(t) * 1e3),
+            "ms_p95": float(np.percentile(t, 95) * 1e3), "points_per_scan": float(np.mean(npts)),
+            "ate_m": ate, "ate_first_m": ate_first, "drift_pct": drift, "rot_drift_deg_m": rot, "segments": nseg,
+            "segment_lengths_m": lengths, "distance_m": dist, "end_error_m": end_err,
+            "end_error_pct": 100 * end_err / max(dist, 1e-9), "degenerate_scans": degenerate,
+            "resets": dict(odo.counters.resets), "skipped": dict(odo.counters.skipped),
+            "voxel_size_m": odo.config.voxel_m, "deskew": odo.config.deskew}
+
+
+def run_ouster(args) -> dict:
+    files = sorted(OUSTER.glob("OS-1-128_*_frame[0-9]_xyz.npy"))
+    poses_f = next(OUSTER.glob("OS-1-128_*_poses_kitti.txt"), None)
+    if len(files) < 2 or poses_f is None:
+        raise FileNotFoundError(f"{OUSTER}: Ouster frames or poses missing")
+    gt = np.loadtxt(poses_f).reshape(-1, 3, 4)
+    gt = np.concatenate([gt, np.tile([[[0, 0, 0, 1.0]]], (len(gt), 1, 1))], axis=1)
+    odo = LidarOdometry(OdometryConfig(max_range_m=args.max_range, voxel_size_m=args.voxel, deskew=False, min_points=100))
+    est, times = [], []
+    for k, f in enumerate(files):
+        pts = np.load(f)
+        t0 = time.perf_counter()
+        r = odo.register(pts, np.zeros(len(pts), np.float32), int(k * 1e8), k)
+        times.append(time.perf_counter() - t0)
+        est.append(r.T_world_lidar)
+    est = np.array(est)
+    pairs = []
+    for i in range(len(est) - 1):
+        rel_e, rel_g = inv_T(est[i]) @ est[i + 1], inv_T(gt[i]) @ gt[i + 1]
+        pairs.append({"frames": [i, i + 1], "est_m": float(np.linalg.norm(rel_e[:3, 3])),
+                      "shipped_m": float(np.linalg.norm(rel_g[:3, 3])),
+                      "diff_m": float(np.linalg.norm(rel_e[:3, 3] - rel_g[:3, 3])),
+                      "rot_diff_deg": rotation_angle_deg(rel_e[:3, :3].T @ rel_g[:3, :3])})
+    return {"frames": len(est), "hz": float(len(times) / np.sum(times)), "points_per_scan": float(np.mean(
+        [len(np.load(f)) for f in files])), "pairs": pairs, "max_diff_m": max(p["diff_m"] for p in pairs),
+        "target_m": 0.05}
+
+
+def main(args: argparse.Namespace) -> int:
+    if not args.recording and not args.ouster:
+        raise ValueError("give --recording PATH (tta sim --scenario park --out PATH) and/or --ouster")
+    result: dict = {"load_avg_1min": os.getloadavg()[0]}
+    if args.recording:
+        r = run_recording(args)
+        result.update(r)
+        result["recording"] = str(args.recording)
+        print(f"park: {r['frames']} scans, {r['points_per_scan']:.0f} points/scan, {r['hz']:.1f} Hz "
+              f"(p95 {r['ms_p95']:.0f} ms), ATE {r['ate_m']:.3f} m, drift {r['drift_pct']:.2f} % over "
+              f"{r['segment_lengths_m']} m segments, end error {r['end_error_m']:.2f} m of {r['distance_m']:.1f} m, "
+              f"degenerate {r['degenerate_scans']}, resets {r['resets']}")
+    if args.ouster:
+        o = run_ouster(args)
+        result["ouster"] = o
+        for p in o["pairs"]:
+            print(f"ouster frames {p['frames']}: KISS-ICP {p['est_m']:.3f} m, shipped {p['shipped_m']:.3f} m, "
+                  f"difference {p['diff_m'] * 100:.1f} cm, {p['rot_diff_deg']:.2f} deg")
+        if not args.recording:
+            result.update({k: o[k] for k in ("frames", "hz")})
+            result["ate_m"] = o["max_diff_m"]
+            result["drift_pct"] = 100 * o["max_diff_m"] / max(p["shipped_m"] for p in o["pairs"])
+    write_json(args.json, result)
+    return 0
