@@ -160,7 +160,8 @@ def main(args: argparse.Namespace) -> int:
           flush=True)
     r = run_pipeline(recording, args.out, endpoint=endpoint, services=services, sample_period_s=args.sample,
                      progress=False, feed=feeder, drain_idle_s=3.0)
-    last = next((t for t in ("paths_scores", "grid", "map_update", "fusion_cloud", "odom_scan") if r.counts.get(t)), None)
+    last = next((t for t in ("paths_scores", "grid", "map_update", "fusion_cloud", "odom_scan")
+                 if r.latency_by_stamp_ms.get(t)), None)
     scans_in = sum(n for k, n in r.play.sent.items() if k.endswith("/lidar/scan"))
     per_stage = {n: {k: s.get(k, 0) for k in ("received", "processed", "dropped", "skipped", "rejected", "errors",
                                               "published", "latency_ms_p95")}
@@ -173,7 +174,7 @@ def main(args: argparse.Namespace) -> int:
                        "cpu_pct_max": round(float(np.max(cpu)), 1) if cpu else None,
                        "rss_mb_first": rss[0] if rss else None, "rss_mb_last": rss[-1] if rss else None,
                        "rss_mb_max": max(rss) if rss else None, "samples": samples if args.soak else samples[::5]}
-    lat = r.latency_ms.get(last, [])
+    lat = r.latency_by_stamp_ms.get(last, [])
     result = {
         "rate_hz": args.rate, "seconds": seconds, "recording": str(recording), "passes": r.play.passes,
         "services": r.services, "missing": r.missing,
@@ -181,8 +182,9 @@ def main(args: argparse.Namespace) -> int:
         "last_stage": last, "last_stage_out": r.counts.get(last, 0) if last else 0,
         "dropped": sum(int(s.get("dropped", 0)) for s in r.status.values()),
         "skipped": sum(int(s.get("skipped", 0)) for s in r.status.values()),
-        "latency_ms": {**percentiles(lat), "stage": f"lidar_scan->{last}" if last else None},
-        "latency_ms_per_stage": {t: percentiles(v) for t, v in r.latency_ms.items()},
+        "latency_ms": {**percentiles(lat), "stage": f"lidar_scan->{last}" if last else None, "measured": "by sensor stamp"},
+        "latency_ms_per_stage": {t: percentiles(v) for t, v in r.latency_by_stamp_ms.items()},
+        "latency_ms_by_origin_attachment": {t: percentiles(v) for t, v in r.latency_ms.items()},
         "per_stage": per_stage, "frames_out": r.counts, "feed_late_ms_max": round(r.play.late_ms_max, 1),
         "rss_mb_max": max((p["rss_mb_max"] or 0) for p in procs.values()) if procs else None,
         "processes": procs, "restarts": r.restarts, "crashed": r.crashed,

@@ -118,8 +118,8 @@ def compute_metrics(recording: Path, outputs: Path | None, robot: str = "r1") ->
 def _pictures(out_dir: Path, grid, scores) -> dict[str, str]:
     made = {}
     try:
-        from services.path_scorer.cmd_plot import plot_grid, plot_scores
-    except ModuleNotFoundError:
+        from services.path_scorer.pictures import plot_grid, plot_scores
+    except ImportError:  # the path scorer's picture module is not there: draw the density layer here
         plot_grid = plot_scores = None
     if grid is not None:
         if plot_grid is not None:
@@ -161,16 +161,18 @@ def build_metrics(result, recording: Path, args_info: dict) -> tuple[dict, dict]
 
     m = compute_metrics(recording, Path(result.record_path) if result.record_path else None)
     grid, scores = m.pop("_last_grid"), m.pop("_last_scores")
-    last = next((t for t in ("paths_scores", "grid", "map_update", "fusion_cloud", "odom_scan", "camera_cube")
-                 if result.latency_ms.get(t)), None)
+    last = next((t for t in ("paths_scores", "grid", "map_update", "fusion_cloud", "odom_scan")
+                 if result.latency_by_stamp_ms.get(t)), None)
     dropped = {n: int(s.get("dropped", 0)) for n, s in result.status.items()}
     rss = [r for samples in result.resources.values() for (_, _, r) in samples]
     metrics = {
         **args_info,
         "services": result.services, "missing": result.missing,
         "pipeline_complete": not result.missing and set(result.services) >= set(PIPELINE),
-        "latency_ms": {**percentiles(result.latency_ms.get(last, [])), "stage": f"lidar_scan->{last}" if last else None},
-        "latency_ms_per_stage": {t: percentiles(v) for t, v in result.latency_ms.items()},
+        "latency_ms": {**percentiles(result.latency_by_stamp_ms.get(last, [])),
+                       "stage": f"lidar_scan->{last}" if last else None, "measured": "by sensor stamp"},
+        "latency_ms_per_stage": {t: percentiles(v) for t, v in result.latency_by_stamp_ms.items()},
+        "latency_ms_by_origin_attachment": {t: percentiles(v) for t, v in result.latency_ms.items()},
         "dropped": sum(dropped.values()), "dropped_per_service": dropped,
         "rejected_per_service": {n: int(s.get("rejected", 0)) for n, s in result.status.items()},
         "frames_in": dict(result.play.sent) if result.play else {}, "frames_out": dict(result.counts),

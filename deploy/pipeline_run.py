@@ -24,6 +24,9 @@ from common.keys import TOPICS, Keys
 
 log = logging.getLogger("tta.pipeline")
 
+#: outputs that are also published on a timer (grid tick, scores of an unchanged grid)
+TIMER_DRIVEN = frozenset(("grid", "paths_scores"))
+
 #: what the pipeline reads from a recording (never the truth_* topics)
 INPUT_TOPICS = ("lidar_scan", "camera_raw", "camera_rgb", "paths_candidates")
 
@@ -43,7 +46,8 @@ class RunResult:
     services: list[str]
     missing: dict[str, str]
     counts: dict[str, int] = field(default_factory=dict)  # output topic -> samples seen
-    latency_ms: dict[str, list[float]] = field(default_factory=dict)  # output topic -> end-to-end latencies
+    latency_ms: dict[str, list[float]] = field(default_factory=dict)  # output topic -> latency by origin attachment
+    latency_by_stamp_ms: dict[str, list[float]] = field(default_factory=dict)  # output topic -> scan->output by stamp
     status: dict[str, dict] = field(default_factory=dict)  # service -> its status reply at the end
     launcher: dict[str, Any] = field(default_factory=dict)
     resources: dict[str, list[tuple[float, float, float]]] = field(default_factory=dict)  # name -> (t_s, cpu %, rss MB)
@@ -63,24 +67,55 @@ class RunResult:
 
 
 class _Latency:
-    """Direct callbacks on the output keys: count samples and keep (now − origin) in ms."""
+    """Direct callbacks on the output keys (and on ``lidar/scan``): per output topic, count samples and
+    measure two latencies, in ms:
+
+    - ``origin``: now − the origin wall clock in the Zenoh attachment (set by the replay, inherited by
+      each service from the input it handles; lost where a service publishes from a timer);
+    - ``by stamp``: arrival of the first output carrying sensor stamp ``s`` − arrival of the scan
+      stamped ``s`` (every stage keeps the stamp of the newest scan it has used), independent of
+      attachments: this is the scan→scores latency for timer-driven stages.
+    """
 
     def __init__(self, session, keys: Keys, topics: list[str]):
+        import msgpack
         import zenoh
 
         from common.service import unpack_origin
 
         self.counts: dict[str, int] = defaultdict(int)
         self.lat: dict[str, list[float]] = defaultdict(list)
-        self.last_t = time.monotonic()
+        self.by_stamp: dict[str, list[float]] = defaultdict(list)
+        self.scan_arrival: dict[int, int] = {}
+        self.seen: dict[str, set] = defaultdict(set)
+        self.last_t = time.monotonic()  # last scan-driven output (not the timer-driven ones)
         self.subs = []
+
+        def stamp_of(sample) -> int | None:
+            try:
+                return int(msgpack.unpackb(sample.payload.to_bytes(), raw=False)["stamp_ns"])
+            except Exception:
+                return None
+
+        def on_scan(sample) -> None:
+            st = stamp_of(sample)
+            if st is not None:
+                self.scan_arrival.setdefault(st, time.time_ns())
+
+        self.subs.append(session.declare_subscriber(keys.topic("lidar_scan"), zenoh.handlers.Callback(on_scan, indirect=False)))
         for t in topics:
-            def cb(sample, t=t) -> None:
+            def cb(sample, t=t, scan_driven=t not in TIMER_DRIVEN) -> None:
+                now = time.time_ns()
                 origin = unpack_origin(sample.attachment)
                 self.counts[t] += 1
-                self.last_t = time.monotonic()
+                if scan_driven:
+                    self.last_t = time.monotonic()
                 if origin:
-                    self.lat[t].append((time.time_ns() - origin) / 1e6)
+                    self.lat[t].append((now - origin) / 1e6)
+                st = stamp_of(sample)
+                if st is not None and st not in self.seen[t] and st in self.scan_arrival:
+                    self.seen[t].add(st)
+                    self.by_stamp[t].append((now - self.scan_arrival[st]) / 1e6)
             self.subs.append(session.declare_subscriber(keys.topic(t), zenoh.handlers.Callback(cb, indirect=False)))
 
     def close(self) -> None:
@@ -201,11 +236,12 @@ def run_pipeline(recording: str | Path, out_dir: str | Path, *, endpoint: str, r
         if timer is not None:
             timer.cancel()
         result.replay_s = time.monotonic() - t_play
-        # drain: until no output for drain_idle_s (or the timeout)
+        # drain: until no scan-driven output for drain_idle_s (or the timeout); the grid and the scores
+        # are also published on a timer, so they never fall silent — give them one more second
         t_drain = time.monotonic()
         while time.monotonic() - t_drain < drain_timeout_s and time.monotonic() - latency.last_t < drain_idle_s:
             time.sleep(0.1)
-        time.sleep(min(0.5, drain_idle_s))
+        time.sleep(1.0)
         result.drain_s = time.monotonic() - t_drain
         result.status = service_statuses(session, keys, launcher.services, timeout_s=5.0)
     finally:
@@ -216,6 +252,7 @@ def run_pipeline(recording: str | Path, out_dir: str | Path, *, endpoint: str, r
         if latency is not None:
             latency.close()
             result.counts, result.latency_ms = dict(latency.counts), dict(latency.lat)
+            result.latency_by_stamp_ms = dict(latency.by_stamp)
         if recorder is not None:
             result.record = recorder.stop()
         if session is not None:
