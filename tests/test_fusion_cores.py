@@ -67,6 +67,7 @@ def test_otsu_splits_a_bimodal_sample_between_the_modes_ignoring_nan():
     assert st.update(v) == pytest.approx(t)
     assert st.update(v[:10]) == pytest.approx(t)  # too few values: the threshold does not jump
     assert np.isnan(otsu_threshold(np.array([np.nan, np.nan])))
+    assert np.isnan(otsu_threshold(np.full(100, 0.3, np.float32), value_range=(-1, 1)))  # nothing to split
 
 
 def test_expected_density_is_equation_4_and_points_without_spectrum_get_the_prior():

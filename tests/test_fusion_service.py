@@ -79,17 +79,38 @@ def test_fusion_rejects_bad_cubes_and_still_publishes_scans_without_a_cube(spawn
     got, pub_cube, pub_scan = _collect(session)
     pub_cube.put(encode(cube(0, 1_000_000_000, K=np.zeros((3, 3)))))          # missing calibration
     pub_cube.put(encode(cube(1, 1_000_000_000, reflectance=np.zeros((H, W, 8), np.float32))))  # dark frame
+    pub_cube.put(encode(cube(2, 1_000_000_000, reflectance=np.full((H, W, 8), 2.0, np.float32))))  # saturated
     pub_cube.put(b"\x93garbage")
     pub_scan.put(encode(scan(0, 1_000_000_000)))                                   # no usable cube at all
     assert wait_for(lambda: len(got) == 1, 10), proc.log()
     assert not got[0].in_fov.any() and np.all(got[0].density_kg_m2 == 2400.0)
-    pub_cube.put(encode(cube(2, 2_000_000_000)))
+    pub_cube.put(encode(cube(3, 2_000_000_000)))
     pub_scan.put(encode(scan(1, 3_000_000_000)))                                   # 1 s away: out of tolerance
     pub_scan.put(encode(scan(2, 2_020_000_000)))                                   # within tolerance
     assert wait_for(lambda: len(got) == 3, 10), proc.log()
     assert not got[1].in_fov.any() and got[2].in_fov.sum() > 100
-    st = wait_for(lambda: (x := status_of(session, "fusion")) and x["rejected"] == 3 and x, 5)
+    st = wait_for(lambda: (x := status_of(session, "fusion")) and x["rejected"] == 4 and x, 5)
     assert st, status_of(session, "fusion")
     assert st["extra"]["no_cube"] == 2 and st["extra"]["fused"] == 1 and st["published"] == 3, st
     log = proc.log()
-    assert "Traceback" not in log and "field=K" in log and "field=reflectance" in log
+    assert "Traceback" not in log and "field=K" in log and "saturated" in log and "dark frame" in log
+
+
+def test_rgb_indices_take_colour_from_the_rgb_camera(spawn, session):
+    from common.frames import RgbImage
+
+    proc = spawn("run", "fusion", "--opt", "metric=gli")
+    wait_service(session, "fusion")
+    got, pub_cube, pub_scan = _collect(session)
+    pub_rgb = session.declare_publisher("tta/r1/camera/rgb", congestion_control=zenoh.CongestionControl.BLOCK)
+    img = np.empty((H, W, 3), np.uint8)
+    img[:] = (60, 120, 30)
+    pub_rgb.put(encode(RgbImage(robot="r1", seq=0, stamp_ns=1_000_000_000, frame_id="camera", image=img, K=K,
+                                distortion=np.zeros(5), T_cam_lidar=T_CAM_LIDAR)))
+    assert wait_for(lambda: (x := status_of(session, "fusion")) and x["inputs"]["rgb"]["received"] == 1, 5)
+    pub_cube.put(encode(cube(0, 1_000_000_000)))
+    pub_scan.put(encode(scan(0, 1_000_000_000)))
+    assert wait_for(lambda: len(got) == 1, 10), proc.log()
+    c = got[0]
+    assert c.metric == "gli" and c.in_fov.sum() > 100
+    np.testing.assert_allclose(c.index[c.in_fov], (240 - 60 - 30) / (240 + 60 + 30), atol=1e-5)

@@ -156,7 +156,14 @@ class Fusion(Service):
         return nearest_sample(img, uv).astype(np.float32) / 255.0
 
     def _fuse(self, scan: DeskewedScan) -> None:
-        self.publish("cloud", self.build_cloud(scan, self._nearest_cube(scan.stamp_ns)))
+        cube = self._nearest_cube(scan.stamp_ns)
+        try:
+            cloud = self.build_cloud(scan, cube)
+        except Exception as e:  # never lose the scan: publish it with no spectrum (prior density)
+            self.stats["fusion_errors"] += 1
+            self.log.error("fusion_failed service=fusion scan_seq=%d error=%r (published without spectra)", scan.seq, e)
+            cloud = self.build_cloud(scan, None)
+        self.publish("cloud", cloud)
 
     def build_cloud(self, scan: DeskewedScan, cube: SpectralCube | None) -> DensityCloud:
         """The DensityCloud of one scan with its paired cube (None: no cube in tolerance)."""

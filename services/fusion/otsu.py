@@ -31,6 +31,8 @@ def otsu_from_histogram(counts: np.ndarray, edges: np.ndarray) -> float:
     between[~np.isfinite(between)] = -1.0
     b = between[:-1] if len(between) > 1 else between
     best = float(b.max())
+    if not best > 0:  # one value only (or all in one bin): nothing to split
+        return float("nan")
     # empty bins between well-separated modes give a plateau of equal variance: take its middle
     plateau = np.flatnonzero(b >= best * (1.0 - 1e-6))
     k0, k1 = int(plateau[0]), int(plateau[-1])
