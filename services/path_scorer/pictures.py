@@ -18,7 +18,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from matplotlib.colors import ListedColormap  # noqa: E402
+from matplotlib.colors import ListedColormap, to_rgb  # noqa: E402
 
 from common.config import CLASS_NAMES  # noqa: E402
 from common.frames import Grid, PathScores  # noqa: E402
@@ -27,6 +27,7 @@ from common.frames import Grid, PathScores  # noqa: E402
 CLASS_COLOURS = {"Grass": "#7fc97f", "Vegetation": "#1b7837", "Track": "#bf9b6f", "Building": "#984ea3",
                  "Pedestrian": "#e41a1c", "Obstacle": "#377eb8", "Other": "#999999"}
 UNKNOWN_COLOUR = "#2b2b2b"
+GROUND_COLOUR = "#e8e2d0"
 
 
 def _extent(grid: Grid) -> list[float]:
@@ -36,18 +37,32 @@ def _extent(grid: Grid) -> list[float]:
 
 
 def _semantic(ax, grid: Grid, class_names) -> None:
+    """Classes coloured; cells observed without a class (bare ground) light, never observed dark.
+    A ``ground_class`` layer (truth grids) colours the bare ground by its surface class."""
     names = list(class_names or CLASS_NAMES)
     cls = grid.layers.get("class")
     if cls is None:
         ax.text(0.5, 0.5, "no class layer", transform=ax.transAxes, ha="center")
         return
-    colours = [UNKNOWN_COLOUR] + [CLASS_COLOURS.get(n, plt.cm.tab10(i % 10)) for i, n in enumerate(names)]
-    idx = np.where(np.isfinite(cls) & (cls >= 0) & (cls < len(names)), cls + 1, 0).astype(int)
+    n = len(names)
+    valid = np.isfinite(cls) & (cls >= 0) & (cls < n)
+    known = grid.layers.get("known")
+    seen = (known > 0) if known is not None else valid
+    base = [CLASS_COLOURS.get(nm, plt.cm.tab10(i % 10)) for i, nm in enumerate(names)]
+    light = [tuple(0.55 * np.array(to_rgb(c)) + 0.45) for c in base]  # ground surfaces: the class colour, paler
+    colours = [UNKNOWN_COLOUR, GROUND_COLOUR] + base + light
+    idx = np.where(seen, 1, 0)
+    gc = grid.layers.get("ground_class")
+    if gc is not None:
+        g_ok = seen & ~valid & np.isfinite(gc) & (gc >= 0) & (gc < n)
+        idx = np.where(g_ok, np.where(g_ok, gc, 0) + 2 + n, idx)
+    idx = np.where(valid & seen, np.where(valid, cls, 0) + 2, idx).astype(int)
     ax.imshow(idx, origin="lower", extent=_extent(grid), cmap=ListedColormap(colours), vmin=-0.5,
               vmax=len(colours) - 0.5, interpolation="nearest")
     present = sorted(set(np.unique(idx).tolist()))
     handles = [plt.Rectangle((0, 0), 1, 1, color=colours[i]) for i in present]
-    labels = ["unknown" if i == 0 else names[i - 1] for i in present]
+    labels = [("unknown", "ground")[i] if i < 2 else (names[i - 2] if i < 2 + n else f"ground: {names[i - 2 - n]}")
+              for i in present]
     ax.legend(handles, labels, loc="upper left", fontsize=7, framealpha=0.8)
     ax.set_title("semantic grid (class layer)")
 
@@ -144,7 +159,7 @@ def plot_scores(grid: Grid, scores: PathScores, out_png: str | Path, class_names
         ax.set_ylabel("y (m, world)")
         ax.set_aspect("equal")
     sm = plt.cm.ScalarMappable(cmap=plt.cm.RdYlGn, norm=plt.Normalize(0, 1))
-    cb = fig.colorbar(sm, ax=[a1, a2], fraction=0.025, pad=0.02)
+    cb = fig.colorbar(sm, ax=[a1, a2], orientation="horizontal", fraction=0.05, pad=0.1, aspect=50)
     cb.set_label("alpha (velocity ratio, DESIGN Eq. 7)")
     best = f"chosen #{scores.chosen}: alpha {scores.alpha[scores.chosen]:.2f}, swept {scores.swept_mass_kg[scores.chosen]:.1f} kg" \
         if scores.chosen >= 0 else "no candidate"
