@@ -78,7 +78,7 @@ class Fusion(Service):
         self.hold_s = float(o.get("hold_ms", 100)) / 1e3
         self.cubes: collections.deque[SpectralCube] = collections.deque(maxlen=int(o.get("cube_buffer", 8)))
         self.rgb: RgbImage | None = None
-        self.pending: collections.deque[tuple[float, DeskewedScan]] = collections.deque()
+        self.pending: collections.deque[tuple[float, DeskewedScan, int]] = collections.deque()  # (t_in, scan, origin_ns)
         self.max_pending = int(o.get("max_pending", 8))
         self.prior = o.get("prior_density_kg_m2")
         self.prior = None if self.prior is None else float(self.prior)
@@ -113,7 +113,7 @@ class Fusion(Service):
         elif input_name == "rgb":
             self.rgb = frame
         else:
-            self.pending.append((time.monotonic(), frame))
+            self.pending.append((time.monotonic(), frame, self._origin_ns))
             self._flush(force=False)
 
     def on_tick(self) -> None:
@@ -127,14 +127,14 @@ class Fusion(Service):
         """Fuse pending scans whose cube can no longer get closer (or that waited hold_ms)."""
         now = time.monotonic()
         while self.pending:
-            t_in, scan = self.pending[0]
+            t_in, scan, origin_ns = self.pending[0]
             newest = self.cubes[-1].stamp_ns if self.cubes else -1
             ready = (force or newest >= scan.stamp_ns or now - t_in >= self.hold_s
                      or len(self.pending) > self.max_pending)
             if not ready:
                 return
             self.pending.popleft()
-            self._fuse(scan)
+            self._fuse(scan, origin_ns)
 
     def _nearest_cube(self, stamp_ns: int) -> SpectralCube | None:
         if not self.cubes:
@@ -155,7 +155,8 @@ class Fusion(Service):
             return None
         return nearest_sample(img, uv).astype(np.float32) / 255.0
 
-    def _fuse(self, scan: DeskewedScan) -> None:
+    def _fuse(self, scan: DeskewedScan, origin_ns: int = 0) -> None:
+        """Fuse and publish one scan; the cloud carries the scan's end-to-end origin time."""
         cube = self._nearest_cube(scan.stamp_ns)
         try:
             cloud = self.build_cloud(scan, cube)
@@ -163,7 +164,7 @@ class Fusion(Service):
             self.stats["fusion_errors"] += 1
             self.log.error("fusion_failed service=fusion scan_seq=%d error=%r (published without spectra)", scan.seq, e)
             cloud = self.build_cloud(scan, None)
-        self.publish("cloud", cloud)
+        self.publish("cloud", cloud, origin_ns=origin_ns or None)
 
     def build_cloud(self, scan: DeskewedScan, cube: SpectralCube | None) -> DensityCloud:
         """The DensityCloud of one scan with its paired cube (None: no cube in tolerance)."""
