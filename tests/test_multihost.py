@@ -77,7 +77,9 @@ elif a["do"] == "collect":  # (seq, receive wall time) of every frame on key for
     s.declare_subscriber(a["key"], zenoh.handlers.Callback(
         lambda x: got.append((decode(x.payload.to_bytes()).seq, time.time())), indirect=False))
     print(json.dumps({"ready": True}), flush=True)
-    time.sleep(a["seconds"])
+    t_end = time.time() + a["seconds"]
+    while time.time() < t_end and len(got) < a.get("stop_after", 10**9):
+        time.sleep(0.1)
     out["got"] = list(got)
     out["status"] = {sv: status(s, sv) for sv in a.get("status_of", [])}
     s.close()
@@ -324,7 +326,41 @@ PIPELINE_B = ["map_keeper", "grid_publisher", "path_scorer"]
 
 
 def test_pipeline_split_over_two_vehicle_hosts_serves_the_grid_to_the_remote_viewer(net):
+    """Replay on vehicle A (sensors, odometry, fusion) -> scores on vehicle B (map, grid, scorer);
+    the remote viewer queries the grid over TLS and its sensor put never reaches the odometry."""
     missing = missing_services(PIPELINE_A + PIPELINE_B)
     if missing:
         pytest.skip("services not implemented yet: " + "; ".join(f"{k}: {v}" for k, v in missing.items()))
-    pytest.skip("the real pipeline run lands with the scenario simulator")
+    rec = net.work / "park-1s.mcap"
+    r = subprocess.run([sys.executable, "-m", "common.cli", "sim", "--scenario", "park", "--seconds", "1", "--seed", "7",
+                        "--out", str(rec)], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.returncode == 0 and rec.is_file(), r.stderr[-3000:]
+    a = _up(net, "a", PIPELINE_A, "up-a")
+    b = _up(net, "b", PIPELINE_B, "up-b")
+    collector = net.probe("b", "vehicle", background=True, do="collect", key="tta/r1/paths/scores", seconds=25,
+                          status_of=PIPELINE_A + PIPELINE_B, stop_after=3)
+    assert json.loads(collector.stdout.readline())["ready"]
+    replay = net.tta("a", "replay", str(rec), "--rate", "1.0", "--no-progress", "--wait", "5",
+                     "--keys", "tta/r1/lidar/**", "tta/r1/camera/**", "--mode", "client",
+                     "--connect", net.endpoint("a"), "--zenoh-config", net.config("vehicle"), name="replay-a")
+    assert replay.p.wait(60) == 0, replay.log()
+    out, err = collector.communicate(timeout=60)
+    assert collector.returncode == 0, err[-2000:]
+    res = json.loads(out.strip().splitlines()[-1])
+    st = res["status"]
+    assert len(res["got"]) >= 1, f"no paths/scores reached vehicle B: {st}\n{a.log()[-2000:]}\n{b.log()[-2000:]}"
+    assert st["map_keeper"]["received"] >= 1 and st["grid_publisher"]["published"] >= 1, st
+    # the remote viewer: every probe also puts a scan on lidar/scan, which the router must drop
+    view = wait_for(lambda: (v := net.probe("v", "viewer", do="viewer", status_of=["lidar_odometry"], grid="tta/r1/grid"))
+                    and v["status"]["lidar_odometry"] and v["status"]["lidar_odometry"]["processed"] >= 10 and v, 30,
+                    interval=0.5)
+    assert view, "the odometry did not process the 10 replayed scans (as seen by the viewer)"
+    assert view["grid"] is not None, f"the viewer got no grid over TLS: {view}"
+    assert view["grid"]["schema"] == "tta.Grid/1" and "density_kg_m2" in view["grid"]["layers"], view
+    assert view["status"]["lidar_odometry"]["received"] == 10, "the viewer's put on lidar/scan reached the odometry"
+    assert view["map_replies"] == 0, "the viewer may not query the map"
+    for p in (a, b):
+        p.stop(signal.SIGINT)
+        assert "Traceback" not in p.log()
+    for log in net.work.glob("logs-up-*/*.log"):
+        assert "Traceback" not in log.read_text(errors="replace"), log
