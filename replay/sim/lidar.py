@@ -12,6 +12,7 @@ are dropped.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -86,26 +87,36 @@ class Sweep:
     column: np.ndarray        # (N,) int32
 
 
+@functools.lru_cache(maxsize=8)
+def _directions_f32(model: XT32) -> np.ndarray:
+    d = model.directions().astype(np.float32)
+    d.setflags(write=False)
+    return d
+
+
 def simulate_sweep(scene, model: XT32, T_world_lidar_columns: np.ndarray, rng: np.random.Generator) -> Sweep:
     """Cast one sweep: ``T_world_lidar_columns`` (columns, 4, 4) is the sensor pose at each column's time."""
     C, K = model.columns, model.channels
     T = np.asarray(T_world_lidar_columns, np.float64)
     if T.shape != (C, 4, 4):
         raise ValueError(f"simulate_sweep: need one pose per column ({C}, 4, 4), got {T.shape}")
-    d_lidar = model.directions()                                   # (C, K, 3)
-    d_world = np.einsum("cij,ckj->cki", T[:, :3, :3], d_lidar).reshape(-1, 3)
-    origins = np.repeat(T[:, :3, 3], K, axis=0)
+    d_lidar = _directions_f32(model)                                # (C, K, 3)
+    R_t = np.ascontiguousarray(T[:, :3, :3].transpose(0, 2, 1), np.float32)
+    d_world = np.matmul(d_lidar, R_t).reshape(-1, 3)                 # row vectors: d @ R^T
+    origins = np.repeat(T[:, :3, 3].astype(np.float32), K, axis=0)
     hit = scene.cast(origins, d_world, rng=rng)
-    rng_noise = rng.normal(0.0, model.range_noise_m, C * K) if model.range_noise_m > 0 else np.zeros(C * K)
-    r = hit["t_hit"].astype(np.float64) + rng_noise
-    keep = (hit["object_id"] >= 0) & np.isfinite(hit["t_hit"]) & (r >= model.min_range_m) & (r <= model.max_range_m)
-    idx = np.flatnonzero(keep)
+    idx = np.flatnonzero(hit["object_id"] >= 0)
+    r = hit["t_hit"][idx]
+    if model.range_noise_m > 0:
+        r = r + np.float32(model.range_noise_m) * rng.standard_normal(idx.size, dtype=np.float32)
+    keep = (r >= model.min_range_m) & (r <= model.max_range_m)
+    idx, r = idx[keep], r[keep]
     oid = hit["object_id"][idx]
-    cos_inc = np.abs(np.einsum("ij,ij->i", hit["normal"][idx].astype(np.float64), d_world[idx]))
+    cos_inc = np.abs(np.einsum("ij,ij->i", hit["normal"][idx], d_world[idx]))
     col, ring = np.divmod(idx, K)
     return Sweep(
-        points=(d_lidar.reshape(-1, 3)[idx] * r[idx, None]).astype(np.float32),
-        intensity=np.clip(255.0 * scene.reflectance_905[oid] * cos_inc, 0.0, 255.0).astype(np.float32),
+        points=d_lidar.reshape(-1, 3)[idx] * r[:, None],
+        intensity=np.minimum(np.float32(255.0) * scene.reflectance_905[oid] * cos_inc, np.float32(255.0)),
         point_time_s=model.column_times_s()[col].astype(np.float32),
         ring=ring.astype(np.uint16),
         object_id=oid.astype(np.int32),

@@ -286,7 +286,9 @@ class Scene:
         d = np.asarray(dirs, np.float32).reshape(-1, 3)
         if o.shape != d.shape:
             raise ValueError(f"cast: origins {o.shape} and dirs {d.shape} differ")
-        d = d / np.sqrt(np.einsum("ij,ij->i", d, d))[:, None]
+        norm2 = np.einsum("ij,ij->i", d, d)
+        if np.abs(norm2 - 1.0).max(initial=0.0) > 1e-6:
+            d = d / np.sqrt(norm2)[:, None]
         n = len(o)
         t_out = np.full(n, np.inf, np.float32)
         id_out = np.full(n, -1, np.int32)
