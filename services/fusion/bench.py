@@ -22,6 +22,7 @@ from common.config import PAPER_CLASSES, PLANTS
 
 PAPER_MS = {"ndvi": 67.8, "ed": 430.1, "sa": 883.7, "bc": 1589.4}
 PAPER_OTHERS_MS = 195.0  # "others 60–195 ms": the slowest of them bounds each
+PAPER_METRICS = ("ndvi", "mgrvi", "gli", "mpri", "rgbvi", "exg", "exr", "exgr", "veg", "evi", "ed", "bc", "sa")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -34,7 +35,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--split", choices=("test", "train", "all"), default="test", help="MUUFL spectra to build from")
     p.add_argument("--fit", action="store_true", help="also fit a model on a train-split set and score it (held out)")
     p.add_argument("--model", default=None, help="class model TOML for gmm (default: the shipped one)")
-    p.add_argument("--repeat", type=int, default=3, help="timing runs per metric (best is reported)")
+    p.add_argument("--repeat", type=int, default=5, help="timing runs per metric (best is reported)")
     p.add_argument("--fusion-rate", action="store_true", help="time the fusion of 64k-point scans")
     p.add_argument("--no-sentinel", action="store_true", help="skip the Sentinel-2 patch")
     p.add_argument("--score-recording", default=None, metavar="REC.mcap",
@@ -65,12 +66,17 @@ def fp_by_class(pred: np.ndarray, labels: np.ndarray, classes: list[str], plant_
     return out
 
 
-def _best_ms(fn, repeat: int):
-    best, out = float("inf"), None
+def _best_ms(fn, repeat: int, cpu: dict | None = None):
+    """Best wall time (ms) of ``repeat`` runs; ``cpu['ms']`` gets the best process CPU time — on a
+    machine shared with other jobs the wall time also counts the time this process was not running."""
+    best, best_cpu, out = float("inf"), float("inf"), None
     for _ in range(max(1, repeat)):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         out = fn()
         best = min(best, (time.perf_counter() - t0) * 1e3)
+        best_cpu = min(best_cpu, (time.process_time() - c0) * 1e3)
+    if cpu is not None:
+        cpu["ms"] = best_cpu
     return best, out
 
 
@@ -96,12 +102,14 @@ def run_metrics(ds, reference: np.ndarray, repeat: int, time_points: int | None)
             v = compute_metric(m, spec, ds.wavelengths_nm, rgb=rgb, reference=reference)
             t = otsu_threshold(v, value_range=METRIC_RANGE.get(m))
             return binarize(v, t, PLANTS_HIGH[m]), t
-        ms, _ = _best_ms(lambda: seg(spec_t, rgb_t), repeat)
+        cpu: dict = {}
+        seg(spec_t, rgb_t)  # warm-up: first-touch page faults of the output arrays
+        ms, _ = _best_ms(lambda: seg(spec_t, rgb_t), repeat, cpu)
         pred, t = seg(ds.spectra, ds.rgb)
-        out[m] = {**scores(pred, truth), "ms": ms, "threshold": t,
+        out[m] = {**scores(pred, truth), "ms": ms, "cpu_ms": cpu["ms"], "threshold": t,
                   "fp_rate_by_class": fp_by_class(pred, ds.labels, ds.classes, plant_names),
                   "blue": "rgb" if ds.rgb is not None else "surrogate band"}
-        print(f"  {m:<6} done ({ms:.1f} ms)", flush=True)
+        print(f"  {m:<6} done ({ms:.1f} ms wall, {cpu['ms']:.1f} ms cpu)", flush=True)
     out["ndvi"].update(_ndvi_planar(spec_t, ds.wavelengths_nm, repeat))
     return out
 
@@ -110,17 +118,27 @@ def _ndvi_planar(spec: np.ndarray, wavelengths_nm: np.ndarray, repeat: int) -> d
     """NDVI + Otsu with the two bands as contiguous planes (the layout of demosaicked band images),
     and the time of one read of the interleaved (N, B) array: the floor for any metric in that layout."""
     from services.fusion.indices import NIR_NM, RED_NM, band_index, ndvi
-    from services.fusion.otsu import otsu_threshold
+    from services.fusion.otsu import ndvi_otsu, otsu_threshold
 
-    nir = np.ascontiguousarray(spec[:, band_index(wavelengths_nm, NIR_NM)])
-    red = np.ascontiguousarray(spec[:, band_index(wavelengths_nm, RED_NM)])
-
-    def run():
-        v = ndvi(nir, red)
-        return v > otsu_threshold(v, value_range=(-1.0, 1.0))
-    ms, _ = _best_ms(run, repeat)
-    read_ms, _ = _best_ms(lambda: spec.sum(dtype=np.float32), repeat)
-    return {"ms_planar_bands": ms, "ms_read_interleaved_array": read_ms}
+    i_nir, i_red = band_index(wavelengths_nm, NIR_NM), band_index(wavelengths_nm, RED_NM)
+    nir = np.ascontiguousarray(spec[:, i_nir])
+    red = np.ascontiguousarray(spec[:, i_red])
+    v = ndvi(nir, red)
+    _, mask, t = ndvi_otsu(nir, red)
+    if t != otsu_threshold(v, value_range=(-1.0, 1.0)) or not np.array_equal(mask, v > t):
+        raise RuntimeError("ndvi_otsu disagrees with ndvi + otsu_threshold")
+    out = {}
+    for name, (a, b) in {"planar_bands": (nir, red), "interleaved_fused": (spec[:, i_nir], spec[:, i_red])}.items():
+        cpu: dict = {}
+        ms, _ = _best_ms(lambda a=a, b=b: ndvi_otsu(a, b), repeat, cpu)
+        out[f"ms_{name}"], out[f"cpu_ms_{name}"] = ms, cpu["ms"]
+    cpu = {}
+    out["ms_read_interleaved_array"], _ = _best_ms(lambda: spec.sum(dtype=np.float32), repeat, cpu)
+    out["cpu_ms_read_interleaved_array"] = cpu["ms"]
+    print(f"  ndvi one-pass: band planes {out['ms_planar_bands']:.1f} ms wall / {out['cpu_ms_planar_bands']:.1f} ms cpu; "
+          f"interleaved {out['ms_interleaved_fused']:.1f} / {out['cpu_ms_interleaved_fused']:.1f}; one read of the "
+          f"(N, B) array {out['ms_read_interleaved_array']:.1f} / {out['cpu_ms_read_interleaved_array']:.1f}")
+    return out
 
 
 def run_model(name: str, model, ds, time_points: int | None, extra: dict) -> dict:
@@ -225,13 +243,13 @@ def run_fusion_rate(n_scans: int = 40) -> dict:
 
 def print_table(title: str, methods: dict) -> None:
     print(f"\n{title}")
-    print(f"{'method':<10}{'IoU':>7}{'Prec':>7}{'Rec':>7}{'Acc':>7}{'F1':>7}{'Spec':>7}{'Δt ms':>10}{'paper ms':>10}"
-          f"{'cloth→P':>9}")
+    print(f"{'method':<12}{'IoU':>7}{'Prec':>7}{'Rec':>7}{'Acc':>7}{'F1':>7}{'Spec':>7}{'Δt ms':>10}{'cpu ms':>9}"
+          f"{'paper ms':>10}{'cloth→P':>9}")
     for m, r in methods.items():
-        paper = PAPER_MS.get(m, PAPER_OTHERS_MS if len(m) <= 5 and m not in ("gmm",) else float("nan"))
+        paper = PAPER_MS.get(m, PAPER_OTHERS_MS if m in PAPER_METRICS else float("nan"))
         cl = r.get("cloth_to_plants")
-        print(f"{m:<10}{r['iou']:7.3f}{r['precision']:7.3f}{r['recall']:7.3f}{r['accuracy']:7.3f}{r['f1']:7.3f}"
-              f"{r['specificity']:7.3f}{r.get('ms', float('nan')):10.1f}{paper:10.1f}"
+        print(f"{m:<12}{r['iou']:7.3f}{r['precision']:7.3f}{r['recall']:7.3f}{r['accuracy']:7.3f}{r['f1']:7.3f}"
+              f"{r['specificity']:7.3f}{r.get('ms', float('nan')):10.1f}{r.get('cpu_ms', float('nan')):9.1f}{paper:10.1f}"
               f"{'' if cl is None else f'{cl:9.4f}'}")
 
 

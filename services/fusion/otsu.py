@@ -87,3 +87,36 @@ class StableThreshold:
                 self.value = t if not np.isfinite(self.value) else (1 - self.alpha) * self.value + self.alpha * t
                 self.updates += 1
         return self.value
+
+
+def ndvi_otsu(nir: np.ndarray, red: np.ndarray, max_samples: int = DEFAULT_MAX_SAMPLES,
+              chunk: int = 1 << 15) -> tuple[np.ndarray, np.ndarray, float]:
+    """NDVI + Otsu in one pass over the data: (ndvi (N,) float32, Plants mask (N,), threshold).
+
+    The threshold comes first, from the NDVI of the same evenly strided sample that
+    :func:`otsu_threshold` would take of the full NDVI (identical result); then one chunked pass
+    computes NDVI and the mask while each chunk is in cache. ``nir``/``red`` may be strided column
+    views of an (N, B) array or contiguous band planes.
+    """
+    n = nir.shape[0]
+    step = max(1, -(-n // max_samples)) if max_samples else 1
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = otsu_threshold(normalized_ndvi_sample(nir[::step], red[::step]), max_samples=0, value_range=(-1.0, 1.0))
+        out = np.empty(n, np.float32)
+        mask = np.empty(n, bool)
+        tmp = np.empty(min(chunk, n), np.float32)
+        tt = np.float32(t)
+        for a in range(0, n, chunk):
+            o = out[a:a + chunk]
+            s = tmp[: o.shape[0]]
+            nn, rr = nir[a:a + chunk], red[a:a + chunk]
+            np.subtract(nn, rr, out=o)
+            np.add(nn, rr, out=s)
+            np.divide(o, s, out=o)
+            np.greater(o, tt, out=mask[a:a + chunk])
+    return out, mask, t
+
+
+def normalized_ndvi_sample(nir: np.ndarray, red: np.ndarray) -> np.ndarray:
+    d = np.subtract(nir, red, dtype=np.float32)
+    return np.divide(d, np.add(nir, red, dtype=np.float32), out=d)
