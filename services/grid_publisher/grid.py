@@ -114,7 +114,8 @@ class GridSettings:
     resolution_m: float = 0.1
     robot_height_m: float = 1.0
     unknown_kg_m2: float = 250.0
-    ground_tol_m: float | None = None  # voxel centres this close to the ground are ground (None: 0.6·voxel + 5 cm)
+    ground_tol_m: float | None = None  # fixed ground band (m); None: adaptive per tile, see ground_band()
+    max_ground_tol_m: float = 0.35     # cap of the adaptive band
     min_hits: int = 1
     ground: GroundSettings = field(default_factory=GroundSettings)
 
@@ -189,28 +190,27 @@ class GridBuilder:
         if not len(ijk):
             return origin, layers
         dens, pp, cls = st.density_max[m], st.p_plants[m], st.class_id[m]
-        centre = (ijk + 0.5) * vs
-        gz = self.ground.height(centre[:, 0], centre[:, 1])  # float64: world z can be large
-        h = centre[:, 2] - gz
-        tol = s.ground_tol_m if s.ground_tol_m is not None else 0.6 * vs + 0.05
-        is_ground = h <= tol
-        is_obst = (~is_ground) & (h - 0.5 * vs < s.robot_height_m)  # any part of the voxel below the robot's top
-        keep = is_ground | is_obst
         # voxel xy squares -> the cells whose centres they contain (a voxel at least a cell wide covers several)
         sub = max(1, int(round(vs / res)))
         offs = (np.arange(sub) + 0.5) * (vs / sub)
         ox, oy = np.meshgrid(offs, offs, indexing="xy")
-        vx = (ijk[keep, 0] * vs)[:, None] + ox.ravel()[None, :]
-        vy = (ijk[keep, 1] * vs)[:, None] + oy.ravel()[None, :]
-        col = np.floor((vx - origin[0]) / res).astype(np.int64).ravel()
-        row = np.floor((vy - origin[1]) / res).astype(np.int64).ravel()
-        rep = np.repeat(np.flatnonzero(keep), sub * sub)
+        col = np.floor(((ijk[:, 0] * vs)[:, None] + ox.ravel()[None, :] - origin[0]) / res).astype(np.int64).ravel()
+        row = np.floor(((ijk[:, 1] * vs)[:, None] + oy.ravel()[None, :] - origin[1]) / res).astype(np.int64).ravel()
+        rep = np.repeat(np.arange(len(ijk)), sub * sub)
         inside = (col >= 0) & (col < n) & (row >= 0) & (row < n)
-        cell = (row * n + col)[inside]
-        v = rep[inside]
+        cell, v = (row * n + col)[inside], rep[inside]
+        # height above the ground plane of the cell's tile
+        ground = self._ground_layer(origin, n)
+        h = (ijk[v, 2] + 0.5) * vs - ground.reshape(-1)[cell]
+        cx, cy = origin[0] + (cell % n + 0.5) * res, origin[1] + (cell // n + 0.5) * res
+        tol = ground_band(h, self.ground.tile_of(cx, cy), vs, s)
+        is_ground = h <= tol
+        is_obst = (~is_ground) & (h - 0.5 * vs < s.robot_height_m)  # any part of the voxel below the robot's top
+        keep = is_ground | is_obst
+        cell, v, h, is_obst = cell[keep], v[keep], h[keep], is_obst[keep]
         flat = {k: a.reshape(-1) for k, a in layers.items()}
         flat["known"][cell] = 1.0
-        ob = is_obst[v]
+        ob = is_obst
         density = np.full(n * n, -np.inf, np.float32)
         np.maximum.at(density, cell[ob], dens[v[ob]])
         has_ob = np.isfinite(density)
@@ -218,7 +218,7 @@ class GridBuilder:
         flat["density_kg_m2"][known] = 0.0
         flat["density_kg_m2"][has_ob] = density[has_ob]
         top = np.full(n * n, -np.inf, np.float32)
-        np.maximum.at(top, cell[ob], (h[v[ob]] + 0.5 * vs).astype(np.float32))
+        np.maximum.at(top, cell[ob], (h[ob] + 0.5 * vs).astype(np.float32))
         flat["max_height"][known] = 0.0
         flat["max_height"][has_ob] = top[has_ob]
         # semantics of the densest voxel: obstacles where there are some, else the ground voxels
@@ -230,8 +230,7 @@ class GridBuilder:
         win &= np.where(has_ob[cell], ob, True)
         flat["p_plants"][cell[win]] = pp[v[win]]
         flat["class"][cell[win]] = cls[v[win]].astype(np.float32)
-        # ground height at every cell centre of a tile with a plane
-        layers["ground_z"][:] = self._ground_layer(origin, n)
+        layers["ground_z"][:] = ground
         return origin, layers
 
     def _ground_layer(self, origin: np.ndarray, n: int) -> np.ndarray:
@@ -243,6 +242,42 @@ class GridBuilder:
             X, Y = np.meshgrid(cx, cy, indexing="xy")
             self._gz_cache = (key, self.ground.height(X, Y).astype(np.float32))
         return self._gz_cache[1]
+
+
+def ground_band(h: np.ndarray, tiles: tuple[np.ndarray, np.ndarray], voxel_size_m: float, s: GridSettings) -> np.ndarray:
+    """Height above the ground plane (m) up to which a voxel centre is ground, per voxel.
+
+    Fixed ``s.ground_tol_m`` when set. Otherwise per tile: the ground layer of a map built from
+    drifting poses is a few voxels thick and the plane (fitted on the lowest points) sits near its
+    bottom. The layer's centre is the median height of the voxels within ``±max_ground_tol_m`` of
+    the plane; nothing lies below the ground, so the spread under the centre (95th percentile)
+    mirrored above it gives the band's top: centre + spread, at least 0.6·voxel + 5 cm and at most
+    ``s.max_ground_tol_m``. One percentile per tile (a loop over tiles, not voxels).
+    """
+    floor = 0.6 * voxel_size_m + 0.05
+    if s.ground_tol_m is not None:
+        return np.full(h.shape, float(s.ground_tol_m))
+    cap = max(floor, s.max_ground_tol_m)
+    tol = np.full(h.shape, floor)
+    near = np.isfinite(h) & (np.abs(h) <= cap)
+    if not near.any():
+        return tol
+    tx, ty = tiles
+    key = tx * 1_000_003 + ty
+    kn = key[near]
+    order = np.argsort(kn, kind="stable")
+    ks, hs = kn[order], h[near][order]
+    starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
+    ends = np.r_[starts[1:], len(ks)]
+    for a, b in zip(starts, ends, strict=True):
+        if b - a < 20:
+            continue
+        layer = hs[a:b]
+        centre = float(np.median(layer))
+        under = centre - layer[layer < centre]
+        spread = float(np.percentile(under, 95)) if len(under) else 0.0
+        tol[key == ks[a]] = float(np.clip(centre + spread, floor, cap))
+    return tol
 
 
 def empty_layers(rows: int, cols: int, unknown_kg_m2: float) -> dict[str, np.ndarray]:
