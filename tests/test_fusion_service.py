@@ -6,7 +6,7 @@ import zenoh
 from conftest import status_of, wait_for, wait_service
 
 from common.codec import decode, encode
-from common.frames import DeskewedScan, DensityCloud, SpectralCube
+from common.frames import DensityCloud, DeskewedScan, SpectralCube
 
 WL = np.array([550, 590, 630, 670, 710, 750, 790, 830], np.float32)
 LEAF = np.array([0.055, 0.045, 0.037, 0.084, 0.236, 0.339, 0.361, 0.375], np.float32)

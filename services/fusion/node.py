@@ -24,7 +24,7 @@ import numpy as np
 
 from common.codec import FrameError
 from common.config import TtaConfig
-from common.frames import DeskewedScan, DensityCloud, RgbImage, SpectralCube
+from common.frames import DensityCloud, DeskewedScan, RgbImage, SpectralCube
 from common.geometry import transform_points
 from common.service import Input, Output, Service
 from services.fusion.classes import GaussianClassModel
