@@ -78,3 +78,17 @@ def test_labelled_set_round_trips_through_npz(tmp_path):
     back = LabelledSet.load(tmp_path / "s.npz")
     np.testing.assert_array_equal(back.spectra, ds.spectra)
     assert back.classes == ds.classes and back.rgb.shape == (500, 3) and back.meta["split"] == "test"
+
+
+def test_model_probabilities_follow_the_class_table_and_stay_normalised():
+    from common.config import ClassSpec
+    from services.fusion.segmentation import Segmenter
+
+    table = [ClassSpec(name="Vegetation", density_kg_m2=20, macro="Plants"),
+             ClassSpec(name="Pedestrian", density_kg_m2=2400, macro="NotPlants")]
+    ds = _pure_test_set(2000)
+    r = Segmenter(table, method="model").run(ds.spectra, ds.wavelengths_nm)
+    assert r.method == "model" and r.class_prob.shape == (2000, 2)
+    np.testing.assert_allclose(r.class_prob[r.ok].sum(axis=1), 1.0, atol=1e-5)
+    leaves = _of(ds, LEAVES) & r.ok
+    assert (r.class_prob[leaves, 0] > 0.5).mean() > 0.95

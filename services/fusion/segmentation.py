@@ -96,7 +96,14 @@ class Segmenter:
             try:
                 self.model.check_bands(wavelengths_nm)
                 prob, ok = self.model.predict(spectra, wavelengths_nm)
-                return SegmentResult(index, align_columns(prob, self.model.class_names, self._names), ok, t, "model")
+                prob = align_columns(prob, self.model.class_names, self._names)
+                # classes of the model missing from the class table: renormalise over those present;
+                # a spectrum whose whole mass lies outside the table gets no answer (prior density)
+                mass = prob.sum(axis=1)
+                ok &= mass > 1e-6
+                prob[ok] /= mass[ok, None]
+                prob[~ok] = 0.0
+                return SegmentResult(index, prob, ok, t, "model")
             except ValueError as e:
                 self.fallbacks += 1
                 if self.fallbacks == 1 or self.fallbacks % 100 == 0:
