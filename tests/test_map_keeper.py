@@ -199,7 +199,7 @@ def test_log_and_snapshot_recover_the_same_map(tmp_path):
     a.evict(np.array([8.0, 1.0]))
     assert a.counters.acknowledged == 20
     b = keeper(tmp_path, radius_m=5.0)  # the first keeper was never closed: like a kill -9
-    assert b.counters.recovered_clouds == 10 and b.store.counters.torn == 0
+    assert b.counters.recovered_clouds == 20 and b.store.counters.torn == 0
     assert_same_map(a, b)
 
 
@@ -266,7 +266,9 @@ def query_map(session, params: str = "", timeout: float = 5.0):
 
 def test_map_keeper_crash_recovery_after_sigkill_holds_every_acknowledged_cloud(spawn, session, tmp_path):
     data_dir = tmp_path / "map"
-    args = ("run", "map_keeper", "--opt", f"data_dir={data_dir}", "--opt", "fsync=always", "--opt", "radius_m=0")
+    # small compact_bytes: snapshots every ~10 clouds, so recovery is snapshot + log tail
+    args = ("run", "map_keeper", "--opt", f"data_dir={data_dir}", "--opt", "fsync=always", "--opt", "radius_m=0",
+            "--opt", "compact_bytes=200000")
     proc = spawn(*args)
     wait_service(session, "map_keeper")
     updates = []
@@ -293,6 +295,7 @@ def test_map_keeper_crash_recovery_after_sigkill_holds_every_acknowledged_cloud(
     proc2 = spawn(*args)
     wait_service(session, "map_keeper")
     assert proc2.wait_log("map_recovered", 10), proc2.log()
+    assert "snapshot=True" in proc2.log() and "snapshot_written" in log1
     m = query_map(session)
     assert isinstance(m, MapUpdate) and m.full
     got = {tuple(x) for x in m.ijk}

@@ -36,6 +36,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-range", type=float, default=100.0, help="metres (voxel = max range / 100)")
     p.add_argument("--voxel", type=float, default=None, help="KISS-ICP voxel size, metres")
     p.add_argument("--no-deskew", action="store_true")
+    p.add_argument("--initial-threshold", type=float, default=None, help="KISS-ICP initial sigma, metres")
+    p.add_argument("--threads", type=int, default=None, help="KISS-ICP threads (0 = all)")
     p.add_argument("--segments", default="5,10,20", help="segment lengths for the drift, metres")
     p.add_argument("--limit", type=int, default=0, help="use only the first N scans")
 
@@ -91,7 +93,12 @@ def relative_drift(gt: np.ndarray, est: np.ndarray, lengths_m: list[float]) -> t
 
 
 def _config(args) -> OdometryConfig:
-    return OdometryConfig(max_range_m=args.max_range, voxel_size_m=args.voxel, deskew=not args.no_deskew)
+    extra = {}
+    if args.initial_threshold is not None:
+        extra["initial_threshold_m"] = args.initial_threshold
+    if args.threads is not None:
+        extra["max_num_threads"] = args.threads
+    return OdometryConfig(max_range_m=args.max_range, voxel_size_m=args.voxel, deskew=not args.no_deskew, **extra)
 
 
 def run_recording(args) -> dict:

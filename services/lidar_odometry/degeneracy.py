@@ -42,9 +42,13 @@ def plane_hessian(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
     return J.T @ J / max(len(p), 1)
 
 
-def assess_degeneracy(points: np.ndarray, threshold: float = 100.0, k: int = 12) -> DegeneracyReport:
-    """Condition of the registration of ``points`` (N, 3), LiDAR frame; degenerate if > ``threshold``."""
+def assess_degeneracy(points: np.ndarray, threshold: float = 100.0, k: int = 12,
+                      max_points: int = 2000) -> DegeneracyReport:
+    """Condition of the registration of ``points`` (N, 3), LiDAR frame; degenerate if > ``threshold``.
+    At most ``max_points`` (an even stride through the cloud) are used: the figure is a ratio."""
     p = np.asarray(points, np.float64)
+    if len(p) > max_points:
+        p = p[:: int(np.ceil(len(p) / max_points))]
     if len(p) < max(k, 6):
         return DegeneracyReport(True, float("inf"), np.zeros(6), np.zeros(6))
     H = plane_hessian(p, surface_normals(p, k))

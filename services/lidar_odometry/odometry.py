@@ -96,7 +96,7 @@ class OdometryConfig:
     gap_reset_s: float = 1.0
     degenerate_condition: float = 100.0
     max_num_threads: int = 0
-    max_num_iterations: int = 500
+    max_num_iterations: int = 100  # KISS-ICP allows 500; on park scans 100 gave the same poses, 2x faster
     convergence_criterion: float = 1e-4
     initial_threshold_m: float = 2.0
     min_motion_th_m: float = 0.1

@@ -61,7 +61,7 @@ class KeeperCounters:
     points: int = 0
     rejected: dict[str, int] = field(default_factory=dict)
     evicted: int = 0
-    recovered_clouds: int = 0
+    recovered_clouds: int = 0  # clouds in the map at start (snapshot + log)
 
 
 class MapKeeper:
@@ -92,6 +92,7 @@ class MapKeeper:
                 self.s.voxel_size_m = float(snap["voxel_size_m"])
             self.map = VoxelMap.from_state(snap["arrays"], self.s.voxel_size_m, self.s.logodds_clamp)
             self.class_names = list(snap["class_names"])
+        snap_clouds = int(snap.get("meta", {}).get("clouds", 0)) if snap is not None else 0
         clouds = evicts = 0
         for rec in self.store.replay():
             if rec.kind == T_DELTA:
@@ -103,9 +104,10 @@ class MapKeeper:
                 self.map.remove(rec.evicted())
                 evicts += 1
         self.store.open_for_append()
-        self.counters.recovered_clouds = clouds
-        self.log.info("map_recovered dir=%s snapshot=%s voxels=%d log_clouds=%d log_evictions=%d torn=%d",
-                      self.store.dir, snap is not None, len(self.map), clouds, evicts, self.store.counters.torn)
+        self.counters.recovered_clouds = snap_clouds + clouds
+        self.log.info("map_recovered dir=%s snapshot=%s snapshot_clouds=%d voxels=%d log_clouds=%d log_evictions=%d "
+                      "torn=%d", self.store.dir, snap is not None, snap_clouds, len(self.map), clouds, evicts,
+                      self.store.counters.torn)
 
     # clouds -----------------------------------------------------------------------------------
     def check(self, cloud: DensityCloud) -> np.ndarray:
@@ -199,7 +201,8 @@ class MapKeeper:
     def maybe_compact(self, force: bool = False) -> bool:
         if not self.store or (not force and self.store.counters.log_bytes < self.s.compact_bytes):
             return False
-        self.store.write_snapshot(self.map.state(), self.map.voxel_size_m, self.class_names)
+        self.store.write_snapshot(self.map.state(), self.map.voxel_size_m, self.class_names,
+                                  {"clouds": self.counters.recovered_clouds + self.counters.accepted})
         self._ack()
         return True
 

@@ -226,12 +226,13 @@ class MapStore:
         return self._pending
 
     # compaction -------------------------------------------------------------------------------
-    def write_snapshot(self, arrays: dict[str, np.ndarray], voxel_size_m: float, class_names: list[str]) -> None:
+    def write_snapshot(self, arrays: dict[str, np.ndarray], voxel_size_m: float, class_names: list[str],
+                       meta: dict | None = None) -> None:
         """Snapshot the map (everything the current log holds) and switch to a new, empty log."""
         self.sync()
         body = msgpack.packb({"version": 1, "log_gen": self.gen + 1, "voxel_size_m": float(voxel_size_m),
-                              "class_names": list(class_names), "arrays": {k: _arr(v) for k, v in arrays.items()}},
-                             use_bin_type=True)
+                              "class_names": list(class_names), "meta": dict(meta or {}),
+                              "arrays": {k: _arr(v) for k, v in arrays.items()}}, use_bin_type=True)
         tmp = self.dir / "snapshot.tmp"
         with open(tmp, "wb") as f:
             f.write(MAGIC + SNAP_HEADER.pack(zlib.crc32(body), len(body)) + body)

@@ -201,11 +201,11 @@ class VoxelMap:
             self.keys = np.insert(self.keys, pos[new], u[new])
             self.slots = np.insert(self.slots, pos[new], new_slots)
         c = self._cols
-        h_old = c["hits"][slot].astype(np.float64)
-        n = delta.count.astype(np.float64)
-        c["dmean"][slot] = ((c["dmean"][slot] * h_old + delta.dsum) / (h_old + n)).astype(np.float32)
-        c["dmax"][slot] = np.where(h_old > 0, np.maximum(c["dmax"][slot], delta.dmax), delta.dmax)
-        c["hits"][slot] = (h_old + n).astype(np.uint32)
+        h_old = c["hits"][slot]
+        h_new = h_old + delta.count
+        c["dmean"][slot] = (c["dmean"][slot] * h_old.astype(np.float32) + delta.dsum) / h_new.astype(np.float32)
+        c["dmax"][slot] = np.maximum(c["dmax"][slot], delta.dmax)  # densities are >= 0, new slots start at 0
+        c["hits"][slot] = h_new
         c["logodds"][slot] = logodds_update(c["logodds"][slot], delta.logit_obs, self.clamp)
         c["class_score"][slot] += delta.class_sum[:, : self.n_classes]
         c["last_seen"][slot] = delta.stamp_ns
