@@ -232,6 +232,29 @@ def test_layout_has_the_final_pose_and_the_regions_ahead(park):
     assert scene.objects[hit["object_id"][0]].name == "shack"
 
 
+def _swept(grid, poly_xy, half_width_m=0.4):
+    """Truth densities of the cells a robot of half width ``half_width_m`` sweeps along ``poly_xy``."""
+    origin, dens, res = grid[0], grid[2], 0.1
+    pts = np.concatenate([np.linspace(a, b, int(np.hypot(*(b - a)) / 0.05) + 2) for a, b in zip(poly_xy[:-1], poly_xy[1:])])
+    off = np.stack(np.meshgrid(*(np.arange(-half_width_m, half_width_m + 1e-9, 0.05),) * 2), -1).reshape(-1, 2)
+    off = off[np.hypot(off[:, 0], off[:, 1]) <= half_width_m]
+    cells = np.unique(np.floor((pts[:, None, :] + off[None] - origin) / res).astype(int).reshape(-1, 2), axis=0)
+    return dens[cells[:, 1], cells[:, 0]]
+
+
+def test_paths_to_the_regions_meet_grass_trunks_and_nothing_on_the_way_round_the_shack(park):
+    grid = park.scene.truth_density_grid(0.1)
+    reg = park.scene.layout["regions"]
+    start = np.zeros(2)
+    grass = _swept(grid, np.array([start, reg["tall_grass"]["aim_xy"]]))
+    assert grass.max() == 20.0 and (grass == 20.0).sum() > 50, "over grass: plants only"
+    trees = _swept(grid, np.array([start, reg["trees"]["trunks_xy"][0]]))
+    assert (trees == 2400.0).sum() > 3, "into the trees: a trunk"
+    occ = reg["occluded"]
+    around = _swept(grid, np.array([start, *occ["via_xy"], occ["aim_xy"]]))
+    assert around.max() < 2400.0, "round the shack: no obstacle on the way"
+
+
 def test_trajectory_moves_at_the_set_speed_and_follows_the_terrain(park):
     t = np.arange(0.0, 1.0, 0.1)
     T = park.trajectory.T_world_robot(t)

@@ -59,6 +59,9 @@ def draw_preview(scene, path_xy: np.ndarray, out: Path, resolution_m: float = 0.
         poly = np.asarray(reg["polygon_xy"])
         ax.add_patch(Polygon(poly, closed=True, fill=False, ls=":", lw=1.5, ec="k"))
         ax.annotate(name, reg["aim_xy"], ha="center", fontsize=8, color="k", weight="bold")
+        if "via_xy" in reg and fp:
+            way = np.array([fp["xy_yaw"][:2], *reg["via_xy"], reg["aim_xy"]])
+            ax.plot(way[:, 0], way[:, 1], ":", color="#1f4cff", lw=1.2)
     handles = [Patch(color=CLASS_COLOURS[c], label=c) for c in CLASS_NAMES]
     ax.legend(handles=handles + ax.get_legend_handles_labels()[0], loc="upper left", fontsize=8, framealpha=0.85)
     ax.set_xlabel("x (m, world)")
