@@ -50,6 +50,9 @@ def main(args: argparse.Namespace) -> int:
                                camera_hfov_deg=args.camera_hfov_deg, truth_resolution_m=args.truth_resolution)
     if args.out and not str(args.out).endswith(".mcap"):
         raise ValueError(f"sim: --out {args.out!r} must end in .mcap")
+    for flag, target in (("--out", args.out), ("--preview", args.preview)):
+        if target:
+            _check_writable(flag, Path(target))
     t0 = time.perf_counter()
     scenario = make_scenario(params)  # validates and builds; nothing written yet
     if args.preview:
@@ -77,6 +80,16 @@ def main(args: argparse.Namespace) -> int:
             print(f"  {k:<28} {n:6d}")
     print(f"wrote {out} ({size / 1e6:.1f} MB) in {dt:.1f} s")
     return 0
+
+
+def _check_writable(flag: str, path: Path) -> None:
+    """A clear error now rather than a traceback after minutes of simulation."""
+    parent = path.resolve().parent
+    existing = next((p for p in (parent, *parent.parents) if p.exists()), None)
+    if existing is None or not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
+        raise ValueError(f"sim: {flag} {path}: cannot write in {existing or parent}")
+    if path.is_dir():
+        raise ValueError(f"sim: {flag} {path} is a directory")
 
 
 class _progress:

@@ -235,7 +235,7 @@ def test_layout_has_the_final_pose_and_the_regions_ahead(park):
 def _swept(grid, poly_xy, half_width_m=0.4):
     """Truth densities of the cells a robot of half width ``half_width_m`` sweeps along ``poly_xy``."""
     origin, dens, res = grid[0], grid[2], 0.1
-    pts = np.concatenate([np.linspace(a, b, int(np.hypot(*(b - a)) / 0.05) + 2) for a, b in zip(poly_xy[:-1], poly_xy[1:])])
+    pts = np.concatenate([np.linspace(a, b, int(np.hypot(*(b - a)) / 0.05) + 2) for a, b in zip(poly_xy[:-1], poly_xy[1:], strict=True)])
     off = np.stack(np.meshgrid(*(np.arange(-half_width_m, half_width_m + 1e-9, 0.05),) * 2), -1).reshape(-1, 2)
     off = off[np.hypot(off[:, 0], off[:, 1]) <= half_width_m]
     cells = np.unique(np.floor((pts[:, None, :] + off[None] - origin) / res).astype(int).reshape(-1, 2), axis=0)
@@ -315,6 +315,7 @@ def test_recording_holds_scans_truth_and_camera_and_is_byte_identical_for_a_seed
     (["--seconds", "0"], "seconds"),
     (["--lidar-rate", "50"], "lidar_rate_hz"),
     (["--out", "x.bag"], "must end in .mcap"),
+    (["--out", "/etc/hostname/x.mcap"], "cannot write"),
 ])
 def test_bad_parameters_exit_2_before_anything_is_written(tmp_path, caplog, args, says):
     out = tmp_path / "x.mcap"
