@@ -65,3 +65,78 @@ def test_every_running_stage_produced_output_and_the_metrics_are_numbers(demo):
         assert m["paths"]["chosen"] is not None and len(m["paths"]["alphas"]) >= 2
         assert all(0.0 <= a <= 1.0 for a in m["paths"]["alphas"])
         assert m["latency_ms"]["stage"] == "lidar_scan->paths_scores" and m["latency_ms"]["p50"] > 0
+
+
+# --- the metrics' pure cores (deploy/metrics.py), on frames built here -----------------------------
+
+def _pose(seq: int, xy, yaw: float = 0.0, stamp_ns: int | None = None):
+
+    from common.frames import Pose
+    from common.geometry import make_T, rot_z
+
+    return Pose(robot="r1", seq=seq, stamp_ns=seq * 100_000_000 if stamp_ns is None else stamp_ns, frame_id="world",
+                T_world_lidar=make_T(rot_z(yaw), [xy[0], xy[1], 0.0]))
+
+
+def test_binary_scores_match_hand_counts():
+    import numpy as np
+
+    from deploy.metrics import binary_scores
+
+    pred = np.array([1, 1, 0, 0, 1], bool)
+    truth = np.array([1, 0, 0, 1, 1], bool)
+    s = binary_scores(pred, truth)  # tp=2 fp=1 fn=1 tn=1
+    assert (s["tp"], s["fp"], s["fn"], s["tn"]) == (2, 1, 1, 1)
+    assert s["iou"] == 0.5 and s["f1"] == round(4 / 6, 4) and s["accuracy"] == 0.6
+
+
+def test_odometry_drift_is_frame_independent_and_measures_the_end_error():
+    from deploy.metrics import odometry_drift
+
+    truth = [_pose(k, (10.0 + k, 5.0), yaw=0.0) for k in range(11)]  # 10 m along x in the world
+    # the odometry's own world is rotated 90° from the truth's (it drives along its y) and overshoots by 5 %
+    est = [_pose(k, (0.0, 1.05 * k), yaw=1.5707963267948966) for k in range(11)]
+    d = odometry_drift(est, truth)
+    assert d["poses"] == 11 and abs(d["distance_m"] - 10.0) < 1e-9
+    assert abs(d["drift_pct"] - 5.0) < 1e-6 and abs(d["final_error_m"] - 0.5) < 1e-9
+    assert odometry_drift([_pose(0, (0, 0), stamp_ns=123)], truth)["drift_pct"] is None
+
+
+def test_grid_error_compares_observed_cells_at_their_world_position():
+    import numpy as np
+
+    from common.frames import Grid
+    from deploy.metrics import grid_error
+
+    def grid(origin, dens, known=None):
+        layers = {"density_kg_m2": dens.astype(np.float32)}
+        if known is not None:
+            layers["known"] = known.astype(np.float32)
+        return Grid(robot="r1", seq=0, stamp_ns=0, frame_id="world", origin_xy=np.array(origin, float),
+                    resolution_m=0.5, layers=layers, robot_xy_yaw=np.zeros(3))
+
+    truth = np.zeros((20, 20))
+    truth[10:12, 10:12] = 2400.0  # an obstacle at world x, y in [5, 6)
+    est = np.full((4, 4), 250.0)  # a window with origin (4.5, 4.5): cells cover [4.5, 6.5)
+    est[1:3, 1:3] = 2400.0
+    known = np.zeros((4, 4))
+    known[1:4, 1:4] = 1
+    est[3, 3] = 20.0  # observed, truth 0 -> error 20
+    g = grid_error(grid((4.5, 4.5), est, known), grid((0.0, 0.0), truth))
+    assert g["cells"] == 9 and g["obstacle_recall"] == 1.0
+    # 4 exact obstacle cells, 4 observed cells at 250 where the truth is 0, one at 20
+    assert abs(g["density_mae_kg_m2"] - (4 * 250.0 + 20.0) / 9) < 1e-3
+
+
+def test_pipeline_bench_retimes_frames_and_summarises_per_minute():
+    import numpy as np
+    from test_runtime import scan
+
+    from common.codec import decode, encode
+    from deploy.bench_pipeline import per_minute, retimed
+
+    f = decode(retimed(encode(scan(3)), 100, 10_000_000_000))
+    assert f.seq == 103 and f.stamp_ns == 3 * 100_000_000 + 10_000_000_000
+    np.testing.assert_array_equal(f.points, scan(3).points)
+    rows = per_minute(list(range(120)), {"a": [(10.0, 5.0, 100.0), (70.0, 5.0, 120.0)]}, 120.0)
+    assert [r["rss_mb_total"] for r in rows] == [100.0, 120.0] and rows[1]["latency_ms_p95"] > rows[0]["latency_ms_p95"]
