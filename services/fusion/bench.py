@@ -36,8 +36,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fit", action="store_true", help="also fit a model on a train-split set and score it (held out)")
     p.add_argument("--model", default=None, help="class model TOML for gmm (default: the shipped one)")
     p.add_argument("--repeat", type=int, default=5, help="timing runs per metric (best is reported)")
-    p.add_argument("--fusion-rate", action="store_true", help="time the fusion of 64k-point scans")
+    p.add_argument("--fusion-rate", action="store_true", help="time the fusion of 64k-point scans (in process)")
+    p.add_argument("--fusion-live", type=float, default=0.0, metavar="SECONDS",
+                   help="feed a real `tta run fusion` process 64k-point scans + cubes at 20 Hz for SECONDS")
+    p.add_argument("--fusion-method", choices=("index", "model"), default="index", help="method for --fusion-live")
     p.add_argument("--no-sentinel", action="store_true", help="skip the Sentinel-2 patch")
+    p.add_argument("--no-table", action="store_true", help="skip Table I (only the fusion timings)")
     p.add_argument("--score-recording", default=None, metavar="REC.mcap",
                    help="only score a recording of the live pipeline (fusion/cloud + truth/labels)")
 
@@ -194,51 +198,170 @@ def run_sentinel() -> dict | None:
 
 
 def run_fusion_rate(n_scans: int = 40) -> dict:
-    """In-process fusion of 64 k-point scans with a 426×339×8 cube: projection → Eq. 4 → encode."""
+    """In-process fusion of 64 k-point scans with a 426×341×8 cube: projection → Eq. 4 → encode."""
     from common.codec import encode
     from common.config import TtaConfig
-    from common.frames import DeskewedScan, SpectralCube
-    from services.fusion.muufl_set import build_muufl_set, camera_bands
     from services.fusion.node import Fusion
 
-    rng = np.random.default_rng(0)
-    centres, fwhm = camera_bands()
-    h, w = 339, 426
-    ds = build_muufl_set(h * w, seed=5)
-    refl = ds.spectra.reshape(h, w, -1)
-    K = np.array([[400.0, 0, w / 2], [0, 400.0, h / 2], [0, 0, 1]])
-    T = np.eye(4)
-    T[:3, :3] = [[0, -1, 0], [0, 0, -1], [1, 0, 0]]
-    cube = SpectralCube(robot="r1", seq=0, stamp_ns=0, frame_id="camera", reflectance=refl, wavelengths_nm=centres,
-                        fwhm_nm=fwhm, valid=np.ones((h, w), bool), K=K, distortion=np.zeros(5), T_cam_lidar=T)
-    # an XT-32-like sweep: 32 rings × 2000 azimuths = 64 000 points: ground 1.8 m below, a wavy wall
-    az = np.linspace(-np.pi, np.pi, 2000, endpoint=False)
-    el = np.radians(np.linspace(15, -16, 32))
-    A, E = np.meshgrid(az, el)
-    wall = 8.0 + 4.0 * np.sin(3 * A)
-    with np.errstate(divide="ignore"):
-        ground = np.where(E < 0, 1.8 / np.sin(-E), np.inf)
-    r = np.minimum(wall, ground) + rng.normal(0, 0.02, A.shape)
-    pts = np.stack([r * np.cos(E) * np.cos(A), r * np.cos(E) * np.sin(A), r * np.sin(E)], -1).reshape(-1, 3)
-    scan = DeskewedScan(robot="r1", seq=0, stamp_ns=0, frame_id="lidar", points=pts.astype(np.float32),
-                        intensity=np.ones(len(pts), np.float32), T_world_lidar=np.eye(4))
+    make_cube, make_scan = _xt32_scene()
+    cube, scan = make_cube(0, 0), make_scan(0, 0)
     out = {}
     for method in ("index", "model"):
         f = Fusion(TtaConfig(), {"method": method})
         f.build_cloud(scan, cube)  # warm-up
-        t = []
+        t, cpu = [], []
         for _ in range(n_scans):
-            t0 = time.perf_counter()
+            c0, t0 = time.process_time(), time.perf_counter()
             c = f.build_cloud(scan, cube)
             encode(c)
             t.append((time.perf_counter() - t0) * 1e3)
+            cpu.append((time.process_time() - c0) * 1e3)
         t = np.array(t)
-        out[method] = {"points_per_scan": int(len(pts)), "points_in_fov": int(c.in_fov.sum()),
+        out[method] = {"points_per_scan": int(len(scan.points)), "points_in_fov": int(c.in_fov.sum()),
                        "ms_median": float(np.median(t)), "ms_p95": float(np.percentile(t, 95)),
-                       "scans_per_s": float(1e3 / np.median(t)), "keeps_up_20hz": bool(np.percentile(t, 95) < 50.0)}
-        print(f"  fusion {method}: {out[method]['ms_median']:.1f} ms/scan median, "
+                       "cpu_ms_median": float(np.median(cpu)), "scans_per_s": float(1e3 / np.median(t)),
+                       "keeps_up_20hz": bool(np.percentile(t, 95) < 50.0)}
+        print(f"  fusion {method}: {out[method]['ms_median']:.1f} ms/scan median (cpu {out[method]['cpu_ms_median']:.1f}), "
               f"p95 {out[method]['ms_p95']:.1f} ms ({out[method]['points_in_fov']} points in the camera)")
     return out
+
+
+def _xt32_scene(n_az: int = 2000, seed: int = 0):
+    """A 426×341×8 cube of MUUFL spectra and a 32 × n_az point sweep (ground + wavy wall) it sees."""
+    from common.frames import DeskewedScan, SpectralCube
+    from services.fusion.muufl_set import build_muufl_set, camera_bands
+
+    rng = np.random.default_rng(seed)
+    centres, fwhm = camera_bands()
+    h, w = 341, 426
+    refl = build_muufl_set(h * w, seed=5).spectra.reshape(h, w, -1)
+    K = np.array([[400.0, 0, w / 2], [0, 400.0, h / 2], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, :3] = [[0, -1, 0], [0, 0, -1], [1, 0, 0]]
+    az = np.linspace(-np.pi, np.pi, n_az, endpoint=False)
+    el = np.radians(np.linspace(15, -16, 32))
+    A, E = np.meshgrid(az, el)
+    with np.errstate(divide="ignore"):
+        ground = np.where(E < 0, 1.8 / np.sin(-E), np.inf)
+    r = np.minimum(8.0 + 4.0 * np.sin(3 * A), ground) + rng.normal(0, 0.02, A.shape)
+    pts = np.stack([r * np.cos(E) * np.cos(A), r * np.cos(E) * np.sin(A), r * np.sin(E)], -1).reshape(-1, 3)
+
+    def cube(seq: int, stamp_ns: int) -> SpectralCube:
+        return SpectralCube(robot="r1", seq=seq, stamp_ns=stamp_ns, frame_id="camera", reflectance=refl,
+                            wavelengths_nm=centres, fwhm_nm=fwhm, valid=np.ones((h, w), bool), K=K,
+                            distortion=np.zeros(5), T_cam_lidar=T)
+
+    def scan(seq: int, stamp_ns: int) -> DeskewedScan:
+        return DeskewedScan(robot="r1", seq=seq, stamp_ns=stamp_ns, frame_id="lidar", points=pts.astype(np.float32),
+                            intensity=np.ones(len(pts), np.float32), T_world_lidar=np.eye(4), scan_seq=seq)
+    return cube, scan
+
+
+def run_fusion_live(seconds: float, method: str = "index", hz: float = 20.0) -> dict:
+    """A real `tta run fusion` process behind a real router: 64 k-point scans with one cube each at
+    ``hz``; counts clouds back and the latency from the scan's put to its cloud's arrival."""
+    import json
+    import socket
+    import subprocess
+    import sys
+    import tempfile
+
+    import zenoh
+
+    from common.bus import open_session
+    from common.codec import encode
+    from common.config import ZenohSettings
+
+    with socket.socket() as so:
+        so.bind(("127.0.0.1", 0))
+        ep = f"tcp/127.0.0.1:{so.getsockname()[1]}"
+    logs = [tempfile.TemporaryFile() for _ in range(2)]
+    cli = [sys.executable, "-m", "common.cli"]
+    router = subprocess.Popen(cli + ["router", "--listen", ep], stdout=logs[0], stderr=subprocess.STDOUT)
+    procs = [router]
+    session = None
+    try:
+        time.sleep(2.0)
+        fusion = subprocess.Popen(cli + ["run", "fusion", "--opt", f"method={method}", "--connect", ep],
+                                  stdout=logs[1], stderr=subprocess.STDOUT)
+        procs.append(fusion)
+        session = open_session(ZenohSettings(mode="peer", connect=[ep]))
+
+        def status():
+            for rep in session.get("tta/r1/status/fusion", timeout=1.0):
+                if rep.ok is not None:
+                    return json.loads(rep.ok.payload.to_bytes())
+            return None
+        deadline = time.monotonic() + 30
+        while status() is None and time.monotonic() < deadline:
+            time.sleep(0.2)
+        sent: dict[int, float] = {}
+        lat: list[float] = []
+        sub = session.declare_subscriber("tta/r1/fusion/cloud", zenoh.handlers.Callback(
+            lambda smp: _on_cloud(smp, sent, lat), indirect=False))
+        pub_c = session.declare_publisher("tta/r1/camera/cube", congestion_control=zenoh.CongestionControl.BLOCK)
+        pub_s = session.declare_publisher("tta/r1/odom/scan", congestion_control=zenoh.CongestionControl.BLOCK)
+        make_cube, make_scan = _xt32_scene()
+        n = int(seconds * hz)
+        cubes = [encode(make_cube(i, i * int(1e9 / hz))) for i in range(min(n, 4))]
+        scans = [encode(make_scan(i, i * int(1e9 / hz))) for i in range(min(n, 4))]
+        time.sleep(1.0)
+        t0 = time.monotonic()
+        for i in range(n):
+            wait = t0 + i / hz - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            # re-stamped copies: seq/stamp change, arrays are the same
+            pub_c.put(_restamp(cubes[i % len(cubes)], i, i * int(1e9 / hz)))
+            sent[i] = time.perf_counter()
+            pub_s.put(_restamp(scans[i % len(scans)], i, i * int(1e9 / hz)))
+        send_s = time.monotonic() - t0
+        deadline = time.monotonic() + 10
+        while len(lat) < n and time.monotonic() < deadline:
+            time.sleep(0.05)
+        st = status() or {}
+        sub.undeclare()
+        arr = np.array(lat) * 1e3 if lat else np.array([np.nan])
+        out = {"method": method, "hz": hz, "scans_sent": n, "send_s": send_s, "clouds_received": len(lat),
+               "latency_ms_median": float(np.median(arr)), "latency_ms_p95": float(np.percentile(arr, 95)),
+               "service": {k: st.get(k) for k in ("received", "processed", "rejected", "dropped", "published",
+                                                  "latency_ms_p95")},
+               "keeps_up": bool(len(lat) == n and (st.get("dropped") or 0) == 0)}
+        print(f"  fusion live ({method}): {len(lat)}/{n} clouds at {hz:.0f} Hz, put→cloud median "
+              f"{out['latency_ms_median']:.1f} ms, p95 {out['latency_ms_p95']:.1f} ms, service dropped "
+              f"{st.get('dropped')}, processing p95 {st.get('latency_ms_p95')} ms")
+        return out
+    finally:
+        if session is not None:
+            session.close()
+        for p in reversed(procs):
+            p.terminate()
+            try:
+                p.wait(5)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def _restamp(payload: bytes, seq: int, stamp_ns: int) -> bytes:
+    import msgpack
+
+    body = msgpack.unpackb(payload, raw=False)
+    body["seq"], body["stamp_ns"] = seq, stamp_ns
+    if "scan_seq" in body:
+        body["scan_seq"] = seq
+    return msgpack.packb(body, use_bin_type=True)
+
+
+def _on_cloud(sample, sent: dict, lat: list) -> None:
+    import msgpack
+
+    now = time.perf_counter()
+    try:
+        seq = msgpack.unpackb(sample.payload.to_bytes(), raw=False).get("scan_seq", -1)
+    except Exception:
+        return
+    if seq in sent:
+        lat.append(now - sent[seq])
 
 
 def print_table(title: str, methods: dict) -> None:
@@ -261,6 +384,14 @@ def main(args: argparse.Namespace) -> int:
     from services.fusion.segmentation import DEFAULT_MODEL
 
     t0 = time.perf_counter()
+    if args.no_table:
+        result = {}
+        if args.fusion_rate:
+            result["fusion_rate"] = run_fusion_rate()
+        if args.fusion_live:
+            result["fusion_live"] = run_fusion_live(args.fusion_live, args.fusion_method)
+        write_json(args.json, result)
+        return 0
     if args.score_recording:
         from services.fusion.truth_score import score_recording
 
@@ -323,6 +454,8 @@ def main(args: argparse.Namespace) -> int:
                         {"ndvi": s2["ndvi"]})
     if args.fusion_rate:
         result["fusion_rate"] = run_fusion_rate()
+    if args.fusion_live:
+        result["fusion_live"] = run_fusion_live(args.fusion_live, args.fusion_method)
     result["wall_s"] = time.perf_counter() - t0
     write_json(args.json, result)
     return 0

@@ -53,10 +53,12 @@ def check_cube(cube: SpectralCube, saturated_fraction: float = 0.5) -> None:
     if not cube.valid.any():
         raise FrameError(CUBE, "valid", "no valid pixel (dark or saturated frame)")
     refl = cube.reflectance
-    finite_max = np.nanmax(np.where(np.isfinite(refl), refl, np.nan)) if np.isfinite(refl).any() else np.nan
-    if not np.isfinite(finite_max) or finite_max <= 0:
-        raise FrameError(CUBE, "reflectance", "all-zero (or non-finite) reflectance: dark frame")
-    sat = float(np.mean(refl[cube.valid] >= 1.5)) if cube.valid.any() else 0.0
+    with np.errstate(invalid="ignore"):
+        if not np.any(refl > 0):  # NaN compares False: an all-NaN cube is dark too
+            raise FrameError(CUBE, "reflectance", "all-zero (or non-finite) reflectance: dark frame")
+        # saturation on every 4th pixel of every 4th row: a frame-level decision, no full-size copy
+        sub, vsub = refl[::4, ::4], cube.valid[::4, ::4]
+        sat = float(np.mean(sub[vsub] >= 1.5)) if vsub.any() else 0.0
     if sat > saturated_fraction:
         raise FrameError(CUBE, "reflectance", f"{sat:.0%} of valid pixels saturated (reflectance ≥ 1.5)")
 
