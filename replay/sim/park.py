@@ -33,6 +33,8 @@ from replay.sim.scene import (
 
 TRACK_HALF_WIDTH_M = 1.1
 GROUND_CELL_M = 0.25
+#: distance of the way round the shack from its walls, m (robot half width 0.4 + margin)
+VIA_CLEARANCE_M = 0.6
 #: random objects stay out of this box in front of the final pose (the designed regions), m
 RESERVED_XY = np.array([[-1.5, -9.0], [19.0, 9.0]])
 
@@ -146,14 +148,14 @@ def build_park(seed: int) -> Scene:
     jit = lambda s: r_layout.uniform(-s, s, 2)  # noqa: E731
 
     # --- the designed regions ahead of the final pose -------------------------------------------
-    shack_c = np.array([10.0, 0.0]) + jit(0.4)
+    shack_c = np.array([9.5, 0.0]) + jit(0.5)
     shack_half, shack_yaw = np.array([1.1, 1.4]), float(r_layout.uniform(-0.15, 0.15))
     sc = _rect_corners(shack_c, shack_half, shack_yaw)
     gz = terrain.z(sc[:, 0], sc[:, 1])
     base, top = gz.min() - 0.1, gz.max() + 2.4
     shack = b.add("shack", "building", box_mesh((*shack_c, (base + top) / 2), (*(2 * shack_half), top - base), shack_yaw))
 
-    grass_c, grass_half, grass_yaw = np.array([4.6, 3.8]) + jit(0.4), np.array([2.6, 1.5]), float(r_layout.uniform(-0.2, 0.2))
+    grass_c, grass_half, grass_yaw = np.array([5.0, 3.4]) + jit(0.4), np.array([2.8, 1.6]), float(r_layout.uniform(-0.2, 0.2))
     grass = b.add("tall_grass_ahead_left", "tall_grass",
                   draped_patch_mesh(terrain, grass_c, grass_half, grass_yaw, 0.8, r_mesh, "ellipse", 0.2, 0.25),
                   transmission=0.55, scatter_depth_m=0.5)
@@ -282,8 +284,9 @@ def build_park(seed: int) -> Scene:
     T_f[:3, :3] = body_rotation(path.heading(L), terrain.normal(xy_f[:1], xy_f[1:]))[0]
     T_f[:3, 3] = [xy_f[0], xy_f[1], float(terrain.z(*xy_f))]
     regions["occluded"] = _shadow_region(xy_f, sc, shack)
-    # a way round the shack's left side into its shadow (clear of the tall grass and the trees)
-    via_local = np.array([[0.0, shack_half[1] + 1.2], [shack_half[0] + 0.9, shack_half[1] + 1.0]])
+    # a way round the shack's right side into its shadow (between the shack and the trees)
+    via_local = np.array([[-shack_half[0], -shack_half[1] - VIA_CLEARANCE_M], [0.0, -shack_half[1] - VIA_CLEARANCE_M],
+                          [shack_half[0] + VIA_CLEARANCE_M, -shack_half[1] - VIA_CLEARANCE_M]])
     regions["occluded"]["via_xy"] = (via_local @ rot_z(shack_yaw)[:2, :2].T + shack_c).tolist()
     layout = {"final_pose": {"T_world_robot": np.round(T_f, 6).tolist(),
                              "xy_yaw": [float(xy_f[0]), float(xy_f[1]), float(path.heading(L)[0])],
