@@ -126,23 +126,30 @@ class GaussianClassModel:
 
     # -- evaluation
     def _compile(self) -> None:
+        """Per component k the weights of φ(x) = [x_i x_j (i ≤ j), x_i, 1] so that φ(x)·W_k =
+        log(π_c w_k N(x; μ_k, Σ_k)); columns grouped by class so class sums are one reduceat."""
         f = len(self.feature_mean)
         iu, ju = _pairs(f)
         off = np.where(iu == ju, 1.0, 2.0)
-        k = len(self.components)
-        W = np.zeros((len(iu) + f + 1, k))
-        member = np.zeros((k, len(self.class_names)))
-        for c, comp in enumerate(self.components):
+        cls_of = [self.class_names.index(c.cls) for c in self.components]
+        order = sorted(range(len(self.components)), key=lambda i: cls_of[i])
+        pri = np.asarray(self.priors, np.float64)
+        W = np.zeros((len(iu) + f + 1, len(order)))
+        for col, i in enumerate(order):
+            comp = self.components[i]
             P = np.linalg.inv(comp.cov)
             _, logdet = np.linalg.slogdet(comp.cov)
             mu = comp.mean
-            W[: len(iu), c] = -0.5 * P[iu, ju] * off
-            W[len(iu): len(iu) + f, c] = P @ mu
-            W[-1, c] = -0.5 * mu @ P @ mu - 0.5 * logdet - 0.5 * f * math.log(2 * math.pi) + math.log(comp.weight)
-            member[c, self.class_names.index(comp.cls)] = 1.0
+            log_prior = math.log(pri[cls_of[i]]) if pri[cls_of[i]] > 0 else -1e30
+            W[: len(iu), col] = -0.5 * P[iu, ju] * off
+            W[len(iu): len(iu) + f, col] = P @ mu
+            W[-1, col] = (-0.5 * mu @ P @ mu - 0.5 * logdet - 0.5 * f * math.log(2 * math.pi)
+                          + math.log(comp.weight) + log_prior)
+        sorted_cls = np.array([cls_of[i] for i in order])
+        self._present = np.unique(sorted_cls)
+        self._starts = np.searchsorted(sorted_cls, self._present)
         self._W, self._iu, self._ju = W, iu, ju
         self._W32 = W.astype(np.float32)
-        self._member_prior = (member * np.asarray(self.priors, np.float64)[None, :]).astype(np.float32)
 
     def check_bands(self, wavelengths_nm: np.ndarray, tol_nm: float = 5.0) -> None:
         wl = np.asarray(wavelengths_nm, np.float64)
@@ -180,10 +187,12 @@ class GaussianClassModel:
             ll, ok_c = self.log_likelihoods(spectra[a:a + CHUNK_ROWS], wavelengths_nm)
             ll -= ll.max(axis=1, keepdims=True)
             np.exp(ll, out=ll)
-            post = ll @ self._member_prior
-            post /= post.sum(axis=1, keepdims=True)
-            post[~ok_c] = 0.0
-            prob[a:a + CHUNK_ROWS] = post
+            sums = np.add.reduceat(ll, self._starts, axis=1)  # Σ over each class's components
+            sums /= sums.sum(axis=1, keepdims=True)
+            out = prob[a:a + CHUNK_ROWS]
+            out[:] = 0.0
+            out[:, self._present] = sums
+            out[~ok_c] = 0.0
             ok[a:a + CHUNK_ROWS] = ok_c
         return prob, ok
 
