@@ -6,7 +6,11 @@ design (DESIGN §1.7's example, so candidate paths can be aimed at each):
 - ahead-left: a tall-grass patch (Grass, ~0.8 m, transmissive);
 - ahead-right: a group of trees with low crowns (trunks Obstacle, crowns Vegetation);
 - ahead-centre: a shack (Building) whose LiDAR shadow, seen from the final pose, is space the LiDAR
-  cannot see. ``scene.layout['regions']`` gives each region's polygon, aim point and object ids.
+  cannot see. ``scene.layout['regions']`` gives each region's ``polygon_xy``, ``aim_xy`` and object
+  ids; ``trees`` also ``trunks_xy``; ``occluded`` also ``via_xy``, waypoints round the shack's right
+  side (0.6 m clear) into its shadow. ``scene.layout['final_pose']`` has ``T_world_robot`` and
+  ``xy_yaw`` (the scenario adds ``T_world_lidar``). Tests elsewhere (test_paths_park) lay paths
+  by hand on the seed-7 layout: changing the geometry here changes theirs.
 
 Along the last ~30 m of track: crop rows on field soil, pedestrians in clothing, a fence of posts,
 a wall, rocks, bushes, trees, more tall grass, dead weeds, leaf litter; an asphalt parking area at
