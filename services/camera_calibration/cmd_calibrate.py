@@ -100,10 +100,11 @@ def _board(args):
 
 
 def _views(args, profile: CameraProfile, step: str) -> tuple[list[np.ndarray], list[CameraRaw]]:
-    from services.camera_calibration.intrinsics import grey_image, to_uint8
+    """Grey float images (distorted band grid) of the step's frames, and the frames."""
+    from services.camera_calibration.intrinsics import grey_image
 
     frames = camera_frames(args.recording, profile, step_seqs(args.recording, step))
-    return [to_uint8(grey_image(f.mosaic, profile, f.exposure_s, f.gain)) for f in frames], frames
+    return [grey_image(f.mosaic, profile, f.exposure_s, f.gain) for f in frames], frames
 
 
 def run_intrinsics(args, profile: CameraProfile) -> tuple[CameraProfile, dict]:
@@ -146,10 +147,10 @@ def run_extrinsics(args, profile: CameraProfile) -> tuple[CameraProfile, dict]:
                 continue
             scans[s.stamp_ns] = s
     K, dist = profile.K_array(), profile.distortion_array()
-    cam_planes, lidar_pts, poses, rings, skipped = [], [], [], [], []
+    cam_planes, lidar_pts, poses, rings, corners, skipped = [], [], [], [], [], []
     for img, f in zip(images, frames, strict=True):
         scan = scans.get(f.stamp_ns)
-        T_cb = ex.board_pose(img, K, dist, board.cols, board.rows, board.square_m)
+        T_cb, c = ex.board_pose(img, K, dist, board.cols, board.rows, board.square_m)
         idx = ex.segment_board(scan.points.astype(np.float64)) if scan is not None else None
         if T_cb is None or idx is None:
             skipped.append(f.seq)
@@ -158,14 +159,20 @@ def run_extrinsics(args, profile: CameraProfile) -> tuple[CameraProfile, dict]:
         lidar_pts.append(scan.points[idx].astype(np.float64))
         rings.append(scan.ring[idx])
         poses.append(T_cb)
+        corners.append(c)
     r = ex.solve(cam_planes, lidar_pts)
-    T = r["T_cam_lidar"]
+    j = ex.refine_joint(r["T_cam_lidar"], poses, corners, ex.object_points(board.cols, board.rows, board.square_m),
+                        lidar_pts, K, dist)
+    T = j["T_cam_lidar"]
     edges = [ex.edge_residual_m(T, Tcb, p, rg, board.outline()) for Tcb, p, rg in zip(poses, lidar_pts, rings, strict=True)]
     start = profile.T_array()
     report = {"step": "extrinsics", "views_used": r["n_views"], "views_skipped": skipped, "lidar_points": r["n_points"],
               "rot_residual_deg_rms": float(np.sqrt(np.mean(np.square(r["rot_residual_deg"])))),
               "rot_residual_deg_max": float(np.max(r["rot_residual_deg"])), "plane_rms_m": r["plane_rms_m"],
               "edge_residual_m": float(np.nanmean(edges)),
+              "joint_reprojection_px": j["reprojection_px"], "joint_plane_rms_m": j["plane_rms_m"],
+              "plane_only_vs_joint": {"rot_deg": rotation_angle_deg(r["T_cam_lidar"][:3, :3].T @ T[:3, :3]),
+                                      "trans_m": float(np.linalg.norm(r["T_cam_lidar"][:3, 3] - T[:3, 3]))},
               "change_from_start": {"rot_deg": rotation_angle_deg(start[:3, :3].T @ T[:3, :3]),
                                     "trans_m": float(np.linalg.norm(start[:3, 3] - T[:3, 3]))},
               "T_cam_lidar": np.round(T, 6).tolist()}
@@ -247,8 +254,9 @@ def run_export(args, profile: CameraProfile) -> dict:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     images, frames = _views(args, profile, "intrinsics")
-    for img, f in zip(images, frames, strict=True):
-        cv2.imwrite(str(out / f"view_{f.seq:04d}.png"), img)
+    for img, f in zip(images, frames, strict=True):  # 16-bit PNG: keeps the precision corners need
+        cv2.imwrite(str(out / f"view_{f.seq:04d}.png"), np.clip(img / max(float(img.max()), 1e-6) * 65535, 0, 65535)
+                    .astype(np.uint16))
     return {"step": "export", "images": len(images), "dir": str(out)}
 
 

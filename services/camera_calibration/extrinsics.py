@@ -4,7 +4,9 @@ Per view: the board pose in the camera by PnP on the detected corners (plane ``n
 ``n_c`` the board z axis in the camera frame, metres); the board in the LiDAR scan by Open3D
 ``segment_plane`` (ground plane removed first, then the board plane among the rest). Then
 ``R n_l = n_c`` over all views (Kabsch) and ``n_c·t = d_c − d_l`` (least squares), refined by
-point-to-plane least squares over every LiDAR board point: ``Σ (n_c·(R p + t) − d_c)²``.
+point-to-plane least squares over every LiDAR board point: ``Σ (n_c·(R p + t) − d_c)²``, and
+finally a joint maximum-likelihood refinement (:func:`refine_joint`) of T_cam_lidar with every
+board pose: image corners reprojected (px) and LiDAR points on their board plane (m).
 The board edges seen by the LiDAR (ends of each ring's run on the board) are checked against the
 camera's board outline afterwards (``edge_residual_m``).
 """
@@ -20,19 +22,19 @@ from common.geometry import make_T, rotation_angle_deg, transform_points
 from services.camera_calibration.intrinsics import find_corners, object_points
 
 
-def board_pose(img8: np.ndarray, K: np.ndarray, dist: np.ndarray, cols: int, rows: int,
-               square_m: float) -> np.ndarray | None:
-    """T_cam_board (4×4) by PnP on the inner corners, or None when the board is not found."""
-    c = find_corners(img8, cols, rows)
+def board_pose(img: np.ndarray, K: np.ndarray, dist: np.ndarray, cols: int, rows: int,
+               square_m: float) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(T_cam_board (4×4) by PnP on the inner corners, the corners (n, 2) px), or (None, None)
+    when the board is not found."""
+    c = find_corners(img, cols, rows)
     if c is None:
-        return None
+        return None, None
     obj = object_points(cols, rows, square_m)
     ok, rv, tv = cv2.solvePnP(obj, c, K, dist, flags=cv2.SOLVEPNP_ITERATIVE)
     if not ok:
-        return None
+        return None, None
     rv, tv = cv2.solvePnPRefineLM(obj, c, K, dist, rv, tv)
-    T = make_T(cv2.Rodrigues(rv)[0], tv.ravel())
-    return T
+    return make_T(cv2.Rodrigues(rv)[0], tv.ravel()), c.astype(np.float64)
 
 
 def board_plane_cam(T_cam_board: np.ndarray) -> tuple[np.ndarray, float]:
@@ -135,3 +137,57 @@ def edge_residual_m(T_cam_lidar: np.ndarray, T_cam_board: np.ndarray, board_poin
     e = np.array(ends)
     d = np.minimum.reduce([np.abs(e[:, 0] - x0), np.abs(e[:, 0] - x1), np.abs(e[:, 1] - y0), np.abs(e[:, 1] - y1)])
     return float(d.mean())
+
+
+def refine_joint(T_cam_lidar0: np.ndarray, poses_cam_board: list[np.ndarray], corners_px: list[np.ndarray],
+                 obj_pts: np.ndarray, lidar_points: list[np.ndarray], K: np.ndarray, dist: np.ndarray,
+                 sigma_px: float = 0.15, sigma_m: float = 0.01) -> dict:
+    """Maximum-likelihood refinement of T_cam_lidar together with every board pose (in the LiDAR
+    frame): image corners reprojected through ``K, dist`` (σ = ``sigma_px``) and LiDAR board points
+    on their board plane (σ = ``sigma_m``). The LiDAR fixes each board's plane far better than PnP
+    (hundreds of points), the camera its position in the image; T_cam_lidar ties the two."""
+    from common.geometry import inv_T, project_points
+
+    V = len(poses_cam_board)
+    T_l_b0 = [inv_T(T_cam_lidar0) @ T for T in poses_cam_board]
+
+    def unpack(x):
+        Tcl = make_T(Rotation.from_rotvec(x[:3]).as_matrix(), x[3:6])
+        Rs = Rotation.from_rotvec(x[6:].reshape(V, 6)[:, :3]).as_matrix()
+        ts = x[6:].reshape(V, 6)[:, 3:]
+        return Tcl, Rs, ts
+
+    n_c = len(obj_pts)
+    pts = np.concatenate(lidar_points)
+    view = np.concatenate([np.full(len(p), k) for k, p in enumerate(lidar_points)])
+    obs = np.concatenate(corners_px)
+
+    def resid(x):
+        Tcl, Rs, ts = unpack(x)
+        # corners: board -> lidar -> camera -> pixels, all views at once
+        pl = np.einsum("vij,nj->vni", Rs, obj_pts) + ts[:, None, :]
+        uv, _, _ = project_points(pl.reshape(-1, 3), K, Tcl, dist)
+        r_img = ((uv - obs) / sigma_px).ravel()
+        # LiDAR points: distance to their board's plane z = 0 (board frame)
+        z = np.einsum("ni,ni->n", pts - ts[view], Rs[view][:, :, 2])
+        return np.concatenate([r_img, z / sigma_m])
+
+    from scipy.sparse import lil_matrix
+
+    n_res = 2 * n_c * V + len(pts)
+    S = lil_matrix((n_res, 6 + 6 * V), dtype=np.int8)
+    S[:, :6] = 0
+    for k in range(V):
+        S[2 * n_c * k: 2 * n_c * (k + 1), :6] = 1
+        S[2 * n_c * k: 2 * n_c * (k + 1), 6 + 6 * k: 12 + 6 * k] = 1
+    rows = 2 * n_c * V + np.arange(len(pts))
+    for j in range(6):
+        S[rows, 6 + 6 * view + j] = 1
+    x0 = np.concatenate([Rotation.from_matrix(T_cam_lidar0[:3, :3]).as_rotvec(), T_cam_lidar0[:3, 3]]
+                        + [np.concatenate([Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3]]) for T in T_l_b0])
+    sol = least_squares(resid, x0, jac_sparsity=S.tocsr(), method="trf", x_scale="jac", xtol=1e-9, ftol=1e-9,
+                        max_nfev=60)
+    Tcl, _, _ = unpack(sol.x)
+    r = sol.fun
+    return {"T_cam_lidar": Tcl, "reprojection_px": float(np.sqrt(np.mean((r[:2 * n_c * V] * sigma_px) ** 2))),
+            "plane_rms_m": float(np.sqrt(np.mean((r[2 * n_c * V:] * sigma_m) ** 2))), "nfev": int(sol.nfev)}
