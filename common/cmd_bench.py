@@ -21,6 +21,7 @@ BENCHES: dict[str, str] = {
     "odometry": "services.lidar_odometry.bench",
     "map": "services.map_keeper.bench",
     "paths": "services.path_scorer.bench",
+    "grid": "services.grid_publisher.bench",
     "pipeline": "deploy.bench_pipeline",
     "recording": "replay.bench",
     "sim": "replay.sim.bench",

@@ -5,8 +5,10 @@ is chosen (Plants 20 kg/m², ¬Plants 2400 kg/m², m_R 250 kg).
 The grid is the scenario's truth grid (the paper's map → grid rule on the true geometry) with the
 scene description's ``occluded`` region (the LiDAR shadow of the shack seen from the final pose)
 set to unknown = m_R read as kg/m², as the pipeline's grid leaves it. The three candidates start at
-the final pose; their waypoints were laid by hand on the seed-7 layout (region jitter is seeded).
-Measured (seed 7): trees 0.486, unknown 0.697, grass 0.925 (swept 180.6 / 90.4 / 19.4 kg).
+the final pose and are derived from the scene description: to the nearest trunk; 0.6 m into the
+tall grass; round the shack (the cheapest of the scene's via points and two detours) until the
+footprint's front pokes into the shadow. Measured (seed 7): trees 0.486, unknown 0.698, grass 0.925
+(swept 180.2 / 90.0 / 19.4 kg).
 """
 from __future__ import annotations
 
@@ -35,6 +37,38 @@ def through(waypoints, n=56) -> np.ndarray:
     return np.c_[np.interp(u, s, c[:, 0]), np.interp(u, s, c[:, 1])]
 
 
+def entry(poly: MPath, a: np.ndarray, b: np.ndarray, beyond_m: float = 0.0) -> np.ndarray:
+    """Where the segment a -> b first enters ``poly``, moved ``beyond_m`` further along it (m)."""
+    t = np.linspace(0.0, 1.0, 4001)
+    seg = a + (b - a) * t[:, None]
+    first = seg[np.argmax(poly.contains_points(seg))]
+    u = (b - a) / np.linalg.norm(b - a)
+    return first + u * beyond_m
+
+
+def best_way_into(poly: MPath, aim, occluder: dict, via, density, grid, profile) -> np.ndarray:
+    """The least costly of three ways round the occluder to the shadow's frontier: the scene's own
+    via points, and detours passing its bounding box on either side with 0.9 m clearance. Each ends
+    where its last leg towards the shadow's aim enters the shadow, 0.2 m short of it, so only the
+    front of the footprint pokes into the unobserved space (a path that drives in deep stops the
+    robot whatever the map holds: its 0.96 m² footprint alone would sweep 240 kg of unknown)."""
+    lo, hi = np.array(occluder["bbox_min"][:2]), np.array(occluder["bbox_max"][:2])
+    c = 0.9
+    routes = [np.array(via, float).reshape(-1, 2),
+              np.array([[lo[0] - 1.5, lo[1] - c], [hi[0] + 0.2, lo[1] - c]]),
+              np.array([[lo[0] - 1.5, hi[1] + c], [hi[0] + 0.2, hi[1] + c]])]
+    best, best_alpha = None, -1.0
+    for r in routes:
+        if len(r) == 0:
+            continue
+        end = entry(poly, r[-1], aim, beyond_m=-0.2)
+        p = through([[0, 0], *r, end])
+        a = score_paths(p[None], None, density, grid.origin_xy, grid.resolution_m, profile).alpha[0]
+        if a > best_alpha:
+            best, best_alpha = p, a
+    return best
+
+
 @pytest.fixture(scope="module")
 def park():
     from replay.sim.scenarios import ParkScenario, SimParams
@@ -57,14 +91,21 @@ def test_paper_example_trees_unknown_grass_alphas_and_grass_chosen(park, tmp_pat
     m_r = 250.0
     d[unseen] = m_r  # never observed: the robot mass as a density
 
+    profile = RobotProfile(mass_kg=m_r, width_m=0.8, length_m=1.2, height_m=1.0)
     trunks = np.array(regions["trees"]["trunks_xy"])
     nearest_trunk = trunks[np.argmin(np.hypot(*trunks.T))]
+    grass_poly = MPath(np.array(regions["tall_grass"]["polygon_xy"]))
+    grass_aim = np.array(regions["tall_grass"]["aim_xy"])
+    occ = regions["occluded"]
+    into_unknown = best_way_into(unseen_poly := MPath(np.array(occ["polygon_xy"])), np.array(occ["aim_xy"]),
+                                 desc["objects"][occ["occluder_object_id"]], occ.get("via_xy", []), d, grid, profile)
     paths = np.stack([
-        through([[0, 0], [2.5, -1.0], nearest_trunk]),                              # into the trees
-        through([[0, 0], [5, -1.0], [8.0, -1.95], [11.0, -2.0], [11.4, -1.2]]),     # round the shack, nose into its shadow
-        through([[0, 0], [2, 0.5], [4.2, 2.4]]),                                     # onto the tall grass
+        through([[0, 0], 0.5 * nearest_trunk, nearest_trunk]),                       # into the trees
+        into_unknown,                                                                 # round the shack, nose into its shadow
+        through([[0, 0], 0.5 * entry(grass_poly, np.zeros(2), grass_aim),            # onto the tall grass, 0.6 m in
+                 entry(grass_poly, np.zeros(2), grass_aim, beyond_m=0.6)]),
     ])
-    profile = RobotProfile(mass_kg=m_r, width_m=0.8, length_m=1.2, height_m=1.0)
+    assert not unseen_poly.contains_point(into_unknown[-1])  # the end pose is at the frontier, its nose inside
     sc = score_paths(paths, None, d, grid.origin_xy, res, profile)
     trees, unknown, grass = sc.alpha
     print(f"paper example alphas: trees={trees:.3f} unknown={unknown:.3f} grass={grass:.3f} "

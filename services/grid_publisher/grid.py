@@ -16,6 +16,7 @@ Cell (r, c) covers x ∈ [x0 + c·res, +res), y ∈ [y0 + r·res, +res) (row = y
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -89,20 +90,29 @@ class VoxelStore:
         if up.full:
             self.clear()
             everything = True
-        else:
-            gone = np.unique(np.concatenate([new_keys, pack_ijk(up.evicted_ijk)]))
-            if len(gone) and len(self.keys):
-                pos = np.minimum(np.searchsorted(gone, self.keys), len(gone) - 1)
-                keep = gone[pos] != self.keys
+        ev = pack_ijk(up.evicted_ijk) if len(up.evicted_ijk) else np.zeros(0, np.int64)
+        if len(ev) and len(self.keys):  # evictions: one compaction pass
+            pos = np.minimum(np.searchsorted(self.keys, ev), len(self.keys) - 1)
+            hit = pos[self.keys[pos] == ev]
+            if len(hit):
+                keep = np.ones(len(self.keys), bool)
+                keep[hit] = False
                 for f in ("keys",) + self.FIELDS:
                     setattr(self, f, getattr(self, f)[keep])
+        vals = {"ijk_": up.ijk[sel].astype(np.int32), "density_max": up.density_max_kg_m2[sel], "p_plants": up.p_plants[sel],
+                "class_id": up.class_id[sel], "hits": up.hits[sel]}
         at = np.searchsorted(self.keys, new_keys)
-        self.keys = np.insert(self.keys, at, new_keys)
-        self.ijk_ = np.insert(self.ijk_, at, up.ijk[sel].astype(np.int32), axis=0)
-        self.density_max = np.insert(self.density_max, at, up.density_max_kg_m2[sel])
-        self.p_plants = np.insert(self.p_plants, at, up.p_plants[sel])
-        self.class_id = np.insert(self.class_id, at, up.class_id[sel])
-        self.hits = np.insert(self.hits, at, up.hits[sel])
+        found = at < len(self.keys)
+        found[found] = self.keys[at[found]] == new_keys[found]
+        if found.any():  # re-observed voxels: overwritten in place
+            for f, v in vals.items():
+                getattr(self, f)[at[found]] = v[found]
+        fresh = ~found
+        if fresh.any():  # new voxels: inserted in key order
+            a = at[fresh]
+            self.keys = np.insert(self.keys, a, new_keys[fresh])
+            for f, v in vals.items():
+                setattr(self, f, np.insert(getattr(self, f), a, v[fresh], axis=0))
         if everything:
             return None
         return np.concatenate([up.ijk, up.evicted_ijk]).astype(np.int64)
@@ -116,6 +126,7 @@ class GridSettings:
     unknown_kg_m2: float = 250.0
     ground_tol_m: float | None = None  # fixed ground band (m); None: adaptive per tile, see ground_band()
     max_ground_tol_m: float = 0.35     # cap of the adaptive band
+    ground_refit_s: float = 2.0        # dirty ground tiles are refitted at most this often (the ground changes slowly)
     min_hits: int = 1
     ground: GroundSettings = field(default_factory=GroundSettings)
 
@@ -130,6 +141,7 @@ class GridBuilder:
         self._dirty: set[tuple[int, int]] | None = None  # None = refit every tile
         self._all_dirty = True
         self._gz_cache: tuple | None = None
+        self._last_refit = -1e18
 
     def apply(self, up: MapUpdate) -> None:
         changed = self.store.apply(up)
@@ -148,19 +160,30 @@ class GridBuilder:
 
     def _refit_ground(self, ijk: np.ndarray) -> None:
         vs = self.store.voxel_size_m
+        now = time.monotonic()
+        if not self._all_dirty and now - self._last_refit < self.s.ground_refit_s:
+            new_tiles = {t for t in (self._dirty or ()) if t not in self.ground.level}
+            if new_tiles:  # tiles never seen get a plane at once; the others wait for the period
+                self._refit_tiles(ijk, new_tiles)
+                self._dirty -= new_tiles
+            return
+        self._last_refit = now
         if self._all_dirty:
             low = ijk[lowest_per_column(ijk)]
             self.ground.refit((low + 0.5) * vs, None)
         elif self._dirty:
-            tx, ty = self.ground.tile_of((ijk[:, 0] + 0.5) * vs, (ijk[:, 1] + 0.5) * vs)
-            dirty = np.array(sorted(self._dirty), np.int64).reshape(-1, 2)
-            key = tx * 1_000_003 + ty
-            m = np.isin(key, dirty[:, 0] * 1_000_003 + dirty[:, 1])
-            sub = ijk[m]
-            low = sub[lowest_per_column(sub)]
-            self.ground.refit((low + 0.5) * vs, set(self._dirty))
+            self._refit_tiles(ijk, set(self._dirty))
         self._all_dirty = False
         self._dirty = set()
+
+    def _refit_tiles(self, ijk: np.ndarray, tiles: set[tuple[int, int]]) -> None:
+        vs = self.store.voxel_size_m
+        tx, ty = self.ground.tile_of((ijk[:, 0] + 0.5) * vs, (ijk[:, 1] + 0.5) * vs)
+        dirty = np.array(sorted(tiles), np.int64).reshape(-1, 2)
+        m = np.isin(tx * 1_000_003 + ty, dirty[:, 0] * 1_000_003 + dirty[:, 1])
+        sub = ijk[m]
+        low = sub[lowest_per_column(sub)]
+        self.ground.refit((low + 0.5) * vs, tiles)
 
     def origin_for(self, robot_xy: np.ndarray) -> tuple[np.ndarray, int]:
         """Grid origin (snapped to the resolution lattice) and side in cells for a robot position."""
@@ -264,9 +287,11 @@ def ground_band(h: np.ndarray, tiles: tuple[np.ndarray, np.ndarray], voxel_size_
         return tol
     tx, ty = tiles
     key = tx * 1_000_003 + ty
-    kn = key[near]
-    order = np.argsort(kn, kind="stable")
-    ks, hs = kn[order], h[near][order]
+    uk, inv = np.unique(key, return_inverse=True)
+    band = np.full(len(uk), floor)
+    ki = inv[near]
+    order = np.argsort(ki, kind="stable")
+    ks, hs = ki[order], h[near][order]
     starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
     ends = np.r_[starts[1:], len(ks)]
     for a, b in zip(starts, ends, strict=True):
@@ -276,8 +301,8 @@ def ground_band(h: np.ndarray, tiles: tuple[np.ndarray, np.ndarray], voxel_size_
         centre = float(np.median(layer))
         under = centre - layer[layer < centre]
         spread = float(np.percentile(under, 95)) if len(under) else 0.0
-        tol[key == ks[a]] = float(np.clip(centre + spread, floor, cap))
-    return tol
+        band[ks[a]] = float(np.clip(centre + spread, floor, cap))
+    return band[inv]
 
 
 def empty_layers(rows: int, cols: int, unknown_kg_m2: float) -> dict[str, np.ndarray]:
