@@ -131,3 +131,13 @@ def test_candidate_generators_start_at_the_pose_with_the_asked_length():
     np.testing.assert_allclose(straight[0, -1], [5.0, 0.0, 0.0], atol=1e-12)
     lat = lattice(0, 0, 0, 2000, n_poses=56)
     assert lat.shape == (2000, 56, 3) and len(np.unique(np.round(lat[:, -1, :2], 6), axis=0)) == 2000
+
+
+def test_threaded_scoring_gives_the_same_sums():
+    density = _grid(5, shape=(80, 80))
+    paths = lattice(0.5, 0.5, 0.2, 300, length_m=3.0, n_poses=20)
+    P = prefix_sums(density, UNKNOWN)
+    one = swept_density_sums(paths, None, ORIGIN, RES, P, 0.8, 1.2, UNKNOWN, threads=1)
+    two = swept_density_sums(paths, None, ORIGIN, RES, P, 0.8, 1.2, UNKNOWN, threads=2)
+    np.testing.assert_array_equal(one[0], two[0])
+    np.testing.assert_array_equal(one[1], two[1])

@@ -5,7 +5,7 @@ spans, alpha, choice) on a fresh random density grid (0.1 m cells, Plants/¬Plan
 with a lattice of two-stage arcs from the grid centre. The scores of a subset are checked against
 the brute-force per-cell reference (``reference.py``; slow). JSON keys: ``candidates``, ``poses``,
 ``hz`` (median wall-clock batch), ``hz_mean``, ``hz_cpu`` (median CPU time per batch: what the
-algorithm costs when the shared machine is busy; ``load_avg_1min`` says how busy), ``batch_ms_p50``/``p95``, ``max_abs_err_vs_reference`` (alpha).
+algorithm costs when the shared machine is busy; ``load_avg_1min`` says how busy), ``batch_ms_p50``/``p95``, ``max_abs_err_vs_reference`` (alpha). ``--threads 2`` uses both cores.
 """
 from __future__ import annotations
 
@@ -29,6 +29,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--length", type=float, default=6.0, help="candidate length, m")
     p.add_argument("--batches", type=int, default=60, help="timed batches")
     p.add_argument("--reference", type=int, default=4, help="candidates checked against the reference")
+    p.add_argument("--threads", type=int, default=1, help="scoring threads (the machine is shared: default 1)")
 
 
 def _grid(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -43,11 +44,12 @@ def main(args: argparse.Namespace) -> int:
     paths = lattice(0.0, 0.0, 0.3, args.candidates, length_m=args.length, n_poses=args.poses)
     grids = [_grid(rng, args.cells) for _ in range(4)]
     score_paths(paths[:2], None, grids[0], origin, res, prof)  # compile / load the kernel
+    score_paths(paths[:128], None, grids[0], origin, res, prof, threads=args.threads)
     times, cpu = [], []
     for b in range(args.batches):
         g = grids[b % len(grids)]
         t0, c0 = time.perf_counter(), time.process_time()
-        sc = score_paths(paths, None, g, origin, res, prof)
+        sc = score_paths(paths, None, g, origin, res, prof, threads=args.threads)
         times.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
     times_ms = np.array(times) * 1e3
@@ -59,7 +61,7 @@ def main(args: argparse.Namespace) -> int:
     ref_s = time.perf_counter() - t0
     err = float(np.abs(velocity_ratio(ref_sum * res * res, prof.mass_kg) - sc.alpha[idx]).max())
     result = {
-        "candidates": args.candidates, "poses": args.poses, "grid_cells": [args.cells, args.cells],
+        "candidates": args.candidates, "poses": args.poses, "threads": args.threads, "grid_cells": [args.cells, args.cells],
         "resolution_m": res, "path_length_m": args.length,
         "hz": round(1e3 / float(np.median(times_ms)), 2), "hz_mean": round(1e3 / float(times_ms.mean()), 2),
         "hz_cpu": round(1e3 / float(np.median(cpu_ms)), 2), "cpu_ms_p50": round(float(np.median(cpu_ms)), 3),

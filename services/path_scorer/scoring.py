@@ -76,11 +76,12 @@ def choose(alpha: np.ndarray, length_m: np.ndarray, length_tol_m: float = 1e-3) 
 
 def score_paths(paths: np.ndarray, n_poses: np.ndarray | None, density_kg_m2: np.ndarray, origin_xy: np.ndarray,
                 resolution_m: float, profile: RobotProfile, unknown_kg_m2: float | None = None,
-                prefix: np.ndarray | None = None) -> Scores:
+                prefix: np.ndarray | None = None, threads: int = 1) -> Scores:
     """Score K candidate paths (world metres) on a density grid (row = y, col = x; Grid geometry).
 
     ``unknown_kg_m2`` (default: the robot mass read as kg/m²) is used outside the grid and for
-    non-finite cells. ``prefix`` may be passed to reuse :func:`prefix_sums` across batches.
+    non-finite cells. ``prefix`` may be passed to reuse :func:`prefix_sums` across batches;
+    ``threads`` > 1 spreads the candidates over threads.
     Raises ValueError for bad candidates (see :func:`check_candidates`).
     """
     n, err = check_candidates(paths, n_poses)
@@ -90,7 +91,7 @@ def score_paths(paths: np.ndarray, n_poses: np.ndarray | None, density_kg_m2: np
     if prefix is None:
         prefix = prefix_sums(density_kg_m2, unknown)
     sums, cells = swept_density_sums(paths, n, np.asarray(origin_xy, np.float64), resolution_m, prefix,
-                                     profile.width_m, profile.length_m, unknown)
+                                     profile.width_m, profile.length_m, unknown, threads)
     mass = sums * resolution_m * resolution_m
     alpha = velocity_ratio(mass, profile.mass_kg)
     length = path_lengths(paths, n)

@@ -19,8 +19,9 @@ numba (one pass over candidates, no Python loop per cell or point).
 """
 from __future__ import annotations
 
+import numba
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 #: spans kept per grid row for one path before the exact bitmap fallback is used
 MAX_SPANS_PER_ROW = 16
@@ -150,10 +151,10 @@ def _piece_rows(x0, y0, dx, dy, c, s, half_len, half_wid, plo, phi, r0):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _swept_kernel(px, py, theta, n_poses, half_len, half_wid, prefix, unknown, out_sum, out_cells):
+def _swept_kernel(px, py, theta, n_poses, half_len, half_wid, prefix, unknown, out_sum, out_cells, k_start=0, k_stop=-1):
     """px, py: (K, P) pose centres in cell units (cell (r, c) centre at X=c, Y=r); theta: (K, P-1).
     half_len/half_wid: footprint half extents in cells. Writes Σ density and swept cell counts."""
-    K = px.shape[0]
+    K = px.shape[0] if k_stop < 0 else k_stop
     rows = prefix.shape[0]
     cols = prefix.shape[1] - 1
     rad = np.sqrt(half_len * half_len + half_wid * half_wid)
@@ -163,9 +164,9 @@ def _swept_kernel(px, py, theta, n_poses, half_len, half_wid, prefix, unknown, o
     cnt = np.zeros(cap, np.int64)
     plo = np.empty(cap)
     phi = np.empty(cap)
-    cos_t = np.cos(theta)
-    sin_t = np.sin(theta)
-    for k in range(K):
+    cos_t = np.cos(theta[k_start:K])
+    sin_t = np.sin(theta[k_start:K])
+    for k in range(k_start, K):
         n = n_poses[k]
         ymin = 1e300
         ymax = -1e300
@@ -188,7 +189,7 @@ def _swept_kernel(px, py, theta, n_poses, half_len, half_wid, prefix, unknown, o
         overflow = False
         for s in range(n - 1):
             mx, my, t1, h1, t2, h2, t3, h3, hy = _piece_params(
-                px[k, s], py[k, s], px[k, s + 1] - px[k, s], py[k, s + 1] - py[k, s], cos_t[k, s], sin_t[k, s],
+                px[k, s], py[k, s], px[k, s + 1] - px[k, s], py[k, s + 1] - py[k, s], cos_t[k - k_start, s], sin_t[k - k_start, s],
                 half_len, half_wid)
             ra = int(np.ceil(my - hy))
             rb = int(np.floor(my + hy))
@@ -225,7 +226,8 @@ def _swept_kernel(px, py, theta, n_poses, half_len, half_wid, prefix, unknown, o
             if overflow:
                 break
         if overflow:
-            total, ncell = _bitmap_fallback(px, py, cos_t, sin_t, k, n, half_len, half_wid, prefix, unknown)
+            total, ncell = _bitmap_fallback(px, py, cos_t[k - k_start], sin_t[k - k_start], k, n, half_len, half_wid,
+                                            prefix, unknown)
             out_sum[k] = total
             out_cells[k] = ncell
             continue
@@ -253,7 +255,7 @@ def _swept_kernel(px, py, theta, n_poses, half_len, half_wid, prefix, unknown, o
 
 
 @njit(cache=True, nogil=True)
-def _bitmap_fallback(px, py, cos_t, sin_t, k, n, half_len, half_wid, prefix, unknown):
+def _bitmap_fallback(px, py, cos_k, sin_k, k, n, half_len, half_wid, prefix, unknown):
     """Exact union for one path with more than MAX_SPANS_PER_ROW disjoint spans in a row:
     mark the cells of every piece's row slices in a bitmap of the path's bounding box."""
     rows = prefix.shape[0]
@@ -275,7 +277,7 @@ def _bitmap_fallback(px, py, cos_t, sin_t, k, n, half_len, half_wid, prefix, unk
     phi = np.empty(nr)
     for s in range(n - 1):
         ra, rb = _piece_rows(px[k, s], py[k, s], px[k, s + 1] - px[k, s], py[k, s + 1] - py[k, s],
-                             cos_t[k, s], sin_t[k, s], half_len, half_wid, plo, phi, r0)
+                             cos_k[s], sin_k[s], half_len, half_wid, plo, phi, r0)
         for r in range(ra, rb + 1):
             i = r - r0
             if plo[i] <= phi[i]:
@@ -296,14 +298,26 @@ def _bitmap_fallback(px, py, cos_t, sin_t, k, n, half_len, half_wid, prefix, unk
     return total, ncell
 
 
+@njit(cache=True, nogil=True, parallel=True)
+def _swept_parallel(px, py, theta, n_poses, half_len, half_wid, prefix, unknown, out_sum, out_cells, n_chunks):
+    """The kernel over ``n_chunks`` contiguous blocks of candidates, one thread per block."""
+    K = px.shape[0]
+    for c in prange(n_chunks):
+        a = c * K // n_chunks
+        b = (c + 1) * K // n_chunks
+        if b > a:
+            _swept_kernel(px, py, theta, n_poses, half_len, half_wid, prefix, unknown, out_sum, out_cells, a, b)
+
+
 def swept_density_sums(paths: np.ndarray, n_poses: np.ndarray | None, origin_xy: np.ndarray, resolution_m: float,
                        prefix: np.ndarray, width_m: float, length_m: float,
-                       unknown_kg_m2: float) -> tuple[np.ndarray, np.ndarray]:
+                       unknown_kg_m2: float, threads: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """Σ_{c∈S} d_m(c) (kg/m², summed over swept cells) and the swept cell count per path.
 
     ``paths``: (K, P, 2|3) world metres (and yaw, rad); ``n_poses``: poses used per path (None = P);
     ``origin_xy``, ``resolution_m``: the grid geometry (``common.frames.Grid``); ``prefix``: from
     :func:`prefix_sums`. Multiply the sum by the cell area to get the swept mass in kg.
+    ``threads`` > 1 splits the candidates over that many threads (numba; same results).
     """
     paths = np.asarray(paths, np.float64)
     K, P = paths.shape[:2]
@@ -315,6 +329,13 @@ def swept_density_sums(paths: np.ndarray, n_poses: np.ndarray | None, origin_xy:
     py = np.ascontiguousarray((paths[:, :, 1] - origin_xy[1]) / resolution_m - 0.5)
     out_sum = np.zeros(K)
     out_cells = np.zeros(K, np.int64)
-    _swept_kernel(px, py, np.ascontiguousarray(theta), n, 0.5 * length_m / resolution_m, 0.5 * width_m / resolution_m,
-                  np.ascontiguousarray(prefix, np.float64), float(unknown_kg_m2), out_sum, out_cells)
+    args = (px, py, np.ascontiguousarray(theta), n, 0.5 * length_m / resolution_m, 0.5 * width_m / resolution_m,
+            np.ascontiguousarray(prefix, np.float64), float(unknown_kg_m2), out_sum, out_cells)
+    if threads > 1 and K >= 64:
+        if numba.config.THREADING_LAYER == "default":  # the TBB found here is too old: numba warns, then skips it
+            numba.config.THREADING_LAYER = "workqueue"
+        numba.set_num_threads(min(int(threads), numba.config.NUMBA_NUM_THREADS))
+        _swept_parallel(*args, 4 * int(threads))
+    else:
+        _swept_kernel(*args)
     return out_sum, out_cells
