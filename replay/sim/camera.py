@@ -170,11 +170,11 @@ def render_camera_frames(scene, T_world_lidar: np.ndarray, profile: CameraProfil
     names = profile.channel_names
     cell_chan = np.array([[names.index(c) for c in row] for row in profile.mosaic])  # (3, 3) channel per cell
     if k == 1:
-        I = chan_tab[obj].reshape(h, s, w, s, B1).mean(axis=(1, 3))  # (h, w, B+1) per superpixel
+        chan = chan_tab[obj].reshape(h, s, w, s, B1).mean(axis=(1, 3))  # (h, w, B+1) per superpixel
         rgb_lin = rgb_tab[obj].reshape(h, s, w, s, 3).mean(axis=(1, 3))
-        # raw[3i+dy, 3j+dx] = I[i, j, channel(dy, dx)]
-        I9 = I[:, :, cell_chan]  # (h, w, 3, 3)
-        signal = I9.transpose(0, 2, 1, 3).reshape(3 * h, 3 * w)
+        # raw[3i+dy, 3j+dx] = chan[i, j, channel(dy, dx)]
+        chan9 = chan[:, :, cell_chan]  # (h, w, 3, 3)
+        signal = chan9.transpose(0, 2, 1, 3).reshape(3 * h, 3 * w)
     else:
         vals = chan_tab[obj].reshape(h, 3, s, w, 3, s, B1).mean(axis=(2, 5))  # (h, dy, w, dx, B+1)
         signal = np.take_along_axis(vals, cell_chan[None, :, None, :, None], axis=4)[..., 0].reshape(3 * h, 3 * w)

@@ -102,23 +102,38 @@ def throughput(profile, recording: str, n: int) -> dict:
     from replay.recording import read_recording
     from services.camera_calibration.cube import CubePipeline
 
+    import cv2
+
     payloads = [m.data for m in read_recording(recording, ["tta/r1/camera/raw"])][-5:]
+    cv2.setNumThreads(1)  # as the service runs (node option cv_threads=1)
     t0 = time.perf_counter()
     pipe = CubePipeline(profile)
     setup_s = time.perf_counter() - t0
-    times = []
+    times, cpu = [], []
     for k in range(n):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         f = decode(payloads[k % len(payloads)], CameraRaw)
         res = pipe.process(f.mosaic, f.exposure_s, f.gain, f.bit_depth)
         encode(SpectralCube(robot=f.robot, seq=f.seq, stamp_ns=f.stamp_ns, frame_id="camera", reflectance=res.reflectance,
                             wavelengths_nm=profile.centres_nm(), fwhm_nm=profile.fwhm_array(), valid=res.valid,
                             K=pipe.K, distortion=pipe.distortion, T_cam_lidar=profile.T_array(), raw_seq=f.seq))
         times.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
     ms = np.array(times) * 1e3
+    cpu_ms = np.array(cpu) * 1e3
     return {"frames_per_s": float(1e3 / np.median(ms)), "frame_ms_median": float(np.median(ms)),
-            "frame_ms_p95": float(np.percentile(ms, 95)), "maps_setup_s": setup_s,
+            "frame_ms_p95": float(np.percentile(ms, 95)), "frame_cpu_ms_median": float(np.median(cpu_ms)),
+            "frames_per_s_cpu": float(1e3 / np.median(cpu_ms)), "load_average_1min": _load(), "maps_setup_s": setup_s,
             "raw_size": [profile.raw_width, profile.raw_height], "cube_size": list(res.reflectance.shape)}
+
+
+def _load() -> float:
+    import os
+
+    try:
+        return float(os.getloadavg()[0])
+    except OSError:
+        return float("nan")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -172,6 +187,7 @@ def main(args: argparse.Namespace) -> int:
     result["nominal_M_reflectance_rms_targets"] = nominal["reflectance_rms_targets"]
     result["nominal_M_reflectance_rms_scene"] = nominal["reflectance_rms_scene"]
     result.update(throughput(est, rec, args.frames))
+    result["cpus"] = __import__("os").cpu_count()
     result["goals"] = GOALS
     result["met"] = {k: (result[k] >= g if k == "frames_per_s" else result[k] <= g) for k, g in GOALS.items()}
     result["timing_s"] = {"simulate": sim_s, "calibrate": cal_s}

@@ -2,7 +2,8 @@
 
 Profile: ``--opt profile=PATH`` (camera profile TOML), else the config's ``camera_profile``, else
 ``common.camera.default_profile()``. Options: ``max_saturated`` (fraction of superpixels with a
-saturated channel above which a frame is rejected, default 0.5).
+saturated channel above which a frame is rejected, default 0.5), ``cv_threads`` (OpenCV threads,
+default 1: six services share the cores; more threads only add contention).
 
 A frame is rejected (counted, one WARNING line) when it is from another camera, its mosaic size
 or bit depth differs from the profile, it is all zero, or mostly saturated. Partly saturated or
@@ -31,6 +32,9 @@ class CameraCalibration(Service):
         self.max_saturated = float(self.options.get("max_saturated", 0.5))
         self.inputs = {"raw": Input("camera_raw", CameraRaw, mode="latest")}
         self.outputs = {"cube": Output("camera_cube")}
+        import cv2
+
+        cv2.setNumThreads(int(self.options.get("cv_threads", 1)))
         self.pipe = CubePipeline(self.profile)
         self.reasons: collections.Counter = collections.Counter()
         self.last = {"valid_fraction": 0.0, "saturated_fraction": 0.0}
