@@ -97,12 +97,12 @@ def reflectance_errors(recording: str, profile, truth: dict, target: dict) -> di
 
 def throughput(profile, recording: str, n: int) -> dict:
     """frames/s of decode(CameraRaw) → CubePipeline → encode(SpectralCube) on full-resolution frames."""
+    import cv2
+
     from common.codec import decode, encode
     from common.frames import CameraRaw, SpectralCube
     from replay.recording import read_recording
     from services.camera_calibration.cube import CubePipeline
-
-    import cv2
 
     payloads = [m.data for m in read_recording(recording, ["tta/r1/camera/raw"])][-5:]
     cv2.setNumThreads(1)  # as the service runs (node option cv_threads=1)
