@@ -58,3 +58,26 @@ def test_picture_functions_write_pngs_for_grids_without_optional_layers(tmp_path
     s = _scores(g)
     nan_class = g.model_copy(update={"layers": {**g.layers, "class": np.full(g.shape, np.nan, np.float32)}})
     assert plot_scores(nan_class, s, tmp_path / "b.png").stat().st_size > 20_000
+
+
+def test_plot_scores_live_takes_the_next_grid_and_its_scores(spawn, session, tmp_path):
+    import time
+
+    import zenoh
+    from conftest import wait_service
+
+    from common.codec import encode
+
+    spawn("run", "path_scorer")
+    wait_service(session, "path_scorer", timeout=60)
+    out = tmp_path / "live.png"
+    plot = spawn("plot", "scores", "--live", "--out", str(out), "--timeout", "40")
+    pub = session.declare_publisher("tta/r1/grid", congestion_control=zenoh.CongestionControl.BLOCK)
+    deadline = time.monotonic() + 45
+    seq = 0
+    while plot.alive() and time.monotonic() < deadline:
+        pub.put(encode(_grid(seq=seq)))
+        seq += 1
+        time.sleep(0.3)
+    assert plot.p.wait(10) == 0, plot.log()
+    assert "7 candidates" in plot.log() and out.stat().st_size > 20_000
