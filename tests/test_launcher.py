@@ -103,3 +103,17 @@ def test_children_die_with_a_sigkilled_launcher(up):
     proc.p.wait()
     gone, alive = psutil.wait_procs(children, timeout=5)
     assert not alive, f"orphans after SIGKILL of the launcher: {[c.pid for c in alive]}"
+
+
+def test_launcher_starts_the_config_s_services_or_the_whole_pipeline(monkeypatch):
+    from common.config import TtaConfig
+    from common.graph import PIPELINE
+    from deploy.launcher import Launcher
+
+    chosen = Launcher(TtaConfig.model_validate({"launch": {"services": ["relay"]}}))
+    assert chosen.requested == ["relay"] and chosen.services == ["relay"]
+    everything = Launcher(TtaConfig())
+    assert everything.requested == list(PIPELINE)
+    assert set(everything.services) | set(everything.missing) == set(PIPELINE)
+    argv = chosen.service_argv("relay")
+    assert argv[1:5] == ["-m", "common.cli", "run", "relay"] and "--connect" in argv

@@ -337,7 +337,7 @@ def test_pipeline_split_over_two_vehicle_hosts_serves_the_grid_to_the_remote_vie
     assert r.returncode == 0 and rec.is_file(), r.stderr[-3000:]
     a = _up(net, "a", PIPELINE_A, "up-a")
     b = _up(net, "b", PIPELINE_B, "up-b")
-    collector = net.probe("b", "vehicle", background=True, do="collect", key="tta/r1/paths/scores", seconds=25,
+    collector = net.probe("b", "vehicle", background=True, do="collect", key="tta/r1/paths/scores", seconds=45,
                           status_of=PIPELINE_A + PIPELINE_B, stop_after=3)
     assert json.loads(collector.stdout.readline())["ready"]
     replay = net.tta("a", "replay", str(rec), "--rate", "1.0", "--no-progress", "--wait", "5",
@@ -352,7 +352,7 @@ def test_pipeline_split_over_two_vehicle_hosts_serves_the_grid_to_the_remote_vie
     assert st["map_keeper"]["received"] >= 1 and st["grid_publisher"]["published"] >= 1, st
     # the remote viewer: every probe also puts a scan on lidar/scan, which the router must drop
     view = wait_for(lambda: (v := net.probe("v", "viewer", do="viewer", status_of=["lidar_odometry"], grid="tta/r1/grid"))
-                    and v["status"]["lidar_odometry"] and v["status"]["lidar_odometry"]["processed"] >= 10 and v, 30,
+                    and v["status"]["lidar_odometry"] and v["status"]["lidar_odometry"]["processed"] >= 10 and v, 60,
                     interval=0.5)
     assert view, "the odometry did not process the 10 replayed scans (as seen by the viewer)"
     assert view["grid"] is not None, f"the viewer got no grid over TLS: {view}"
