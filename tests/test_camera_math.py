@@ -118,3 +118,11 @@ def test_fit_M_recovers_a_known_matrix_and_refuses_singular_designs():
         fit_M(greys, greys)
     with pytest.raises(ValueError, match="takes 8"):
         apply_M(np.ones(7), M)
+
+
+def test_shipped_cms_v_profile_is_valid_and_calibrated():
+    from pathlib import Path
+
+    p = CameraProfile.from_toml(Path(__file__).resolve().parents[1] / "services/camera_calibration/profiles/cms_v.toml")
+    assert p.grid_shape == (341, 426) and p.camera == "cms"
+    assert not np.allclose(p.M_array(), default_profile().M_array())  # crosstalk-corrected, not the nominal M
