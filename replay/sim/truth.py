@@ -20,6 +20,7 @@ from common.config import CLASS_NAMES, PAPER_CLASSES, ClassSpec
 from replay.sim.scene import _raycaster, cast_first
 
 _MAX_ROUNDS = 6
+_CHUNK_CELLS = 131072
 
 
 @dataclass
@@ -91,21 +92,37 @@ def truth_grid(scene, resolution_m: float = 0.1, robot_height_m: float = 1.0, gr
         raise ValueError(f"truth grid: need resolution > 0 and robot height > ground band >= 0, got "
                          f"{resolution_m}, {robot_height_m}, {ground_band_m}")
     origin, X, Y = cell_centres(scene.extent_xy, resolution_m)
-    shape = X.shape
-    x, y = X.ravel(), Y.ravel()
-    g = scene.ground_z(x, y)
     rc = scene.objects_only_raycaster()
-    obj_of = scene.non_ground_ids
-    n = x.size
-    # tallest top: one downward ray per cell
+    ground_ids = np.flatnonzero(scene.is_ground)
+    grc = _raycaster([scene.meshes[i] for i in ground_ids])
+    dens_of_class = np.array([next(c.density_kg_m2 for c in classes if c.name == name) for name in CLASS_NAMES])
     z_top = float(max(o.bbox[1, 2] for o in scene.objects)) + 1.0
+    x, y = X.ravel(), Y.ravel()
+    out = {k: np.empty(x.size, dt) for k, dt in (("cls", np.int16), ("dens", np.float32), ("hmax", np.float32),
+                                                   ("g", np.float32), ("gcls", np.int16), ("top", np.int16))}
+    for a in range(0, x.size, _CHUNK_CELLS):  # bounded memory: the rays of one chunk at a time
+        sl = slice(a, a + _CHUNK_CELLS)
+        for k, v in _truth_cells(scene, rc, grc, ground_ids, x[sl], y[sl], z_top, robot_height_m, ground_band_m,
+                                 dens_of_class).items():
+            out[k][sl] = v
+    shape = X.shape
+    return TruthGrid(origin, float(resolution_m), out["cls"].reshape(shape), out["dens"].reshape(shape),
+                     out["hmax"].reshape(shape), out["g"].reshape(shape), out["gcls"].reshape(shape),
+                     out["top"].reshape(shape))
+
+
+def _truth_cells(scene, rc, grc, ground_ids, x, y, z_top, robot_height_m, ground_band_m, dens_of_class) -> dict:
+    """Truth of the cells centred at (x, y): see :func:`truth_grid`."""
+    n = x.size
+    g = scene.ground_z(x, y)
+    obj_of = scene.non_ground_ids
+    # tallest top: one downward ray per cell
     down = np.tile(np.array([0.0, 0.0, -1.0], np.float32), (n, 1))
     t, gid, _ = cast_first(rc, np.column_stack([x, y, np.full(n, z_top)]), down)
     max_h = np.where(gid >= 0, np.maximum(z_top - t - g, 0.0), 0.0)
-    top_cls = np.where(gid >= 0, scene.class_ids[obj_of[np.maximum(gid, 0)]].astype(np.int16), -1).astype(np.int16)
+    top_cls = np.where(gid >= 0, scene.class_ids[obj_of[np.maximum(gid, 0)]].astype(np.int16), -1)
     # objects in the band [ground + ground_band, ground + robot_height]
     present = column_objects(rc, np.column_stack([x, y, g + ground_band_m]), g + robot_height_m)
-    dens_of_class = np.array([next(c.density_kg_m2 for c in classes if c.name == name) for name in CLASS_NAMES])
     best_d = np.zeros(n)
     best_c = np.full(n, -1, np.int16)
     for r in range(present.shape[1]):
@@ -116,12 +133,9 @@ def truth_grid(scene, resolution_m: float = 0.1, robot_height_m: float = 1.0, gr
         better = (best_c[idx] < 0) | (d > best_d[idx])
         best_d[idx[better]], best_c[idx[better]] = d[better], cls[better]
     # ground surface class: a ray down onto the ground meshes only
-    ground_ids = np.flatnonzero(scene.is_ground)
-    grc = _raycaster([scene.meshes[i] for i in ground_ids])
     _, gg, _ = cast_first(grc, np.column_stack([x, y, g + 1.0]), down)
-    gcls = np.where(gg >= 0, scene.class_ids[ground_ids[np.maximum(gg, 0)]].astype(np.int16), -1).astype(np.int16)
-    return TruthGrid(origin, float(resolution_m), best_c.reshape(shape), best_d.astype(np.float32).reshape(shape),
-                     max_h.astype(np.float32).reshape(shape), g.astype(np.float32).reshape(shape), gcls.reshape(shape), top_cls.reshape(shape))
+    gcls = np.where(gg >= 0, scene.class_ids[ground_ids[np.maximum(gg, 0)]].astype(np.int16), -1)
+    return {"cls": best_c, "dens": best_d, "hmax": max_h, "g": g, "gcls": gcls, "top": top_cls}
 
 
 def point_labels(scene, object_ids: np.ndarray) -> np.ndarray:
