@@ -7,7 +7,7 @@ Makes the calibration scenario (unless --recording), runs ``tta calibrate intrin
 the truth: reprojection error (px), K/distortion map error (px), T_cam_lidar rotation (°) and
 translation (m) errors, reflectance RMS on the target patches (patch means of the service's cubes)
 and on the validation materials (other MUUFL spectra, every valid pixel), both with the calibrated
-M; and the frames/s of the service's per-frame work (decode CameraRaw → cube → encode
+M, plus every pixel of park-scene cubes against the object it sees; and the frames/s of the service's per-frame work (decode CameraRaw → cube → encode
 SpectralCube) on full-resolution raw frames.
 """
 from __future__ import annotations
@@ -93,6 +93,59 @@ def reflectance_errors(recording: str, profile, truth: dict, target: dict) -> di
         out[f"reflectance_rms_{name}_per_band"] = np.round(per_band, 5).tolist()
         out[f"reflectance_{name}_samples"] = int(len(d))
     return out
+
+
+class _Opaque:
+    """A scene seen with every object opaque (first surface), so the truth of a pixel is one object."""
+
+    def __init__(self, scene):
+        self.scene = scene
+        self.wavelengths_nm, self.object_reflectance, self.objects = (scene.wavelengths_nm, scene.object_reflectance,
+                                                                      scene.objects)
+
+    def cast(self, origins, dirs, rng=None):
+        return self.scene.cast(origins, dirs, None)
+
+
+def park_errors(est, true_p, seed: int, times_s=(3.0, 8.0, 13.0)) -> dict:
+    """Per-pixel reflectance RMS of cubes (``est`` profile) of the park scene rendered with the true
+    camera, against the band reflectance of the object each pixel truly sees (pixels whose 5×5
+    neighbourhood is one object; sky excluded; grass and crowns opaque here)."""
+    import cv2
+
+    from common.geometry import inv_T
+    from replay.sim.camera import render_camera_frames, true_band_reflectance
+    from replay.sim.scenarios import SimParams, make_scenario
+    from services.camera_calibration.cube import CubePipeline
+
+    sc = make_scenario(SimParams(scenario="park", seconds=max(times_s) + 1.0, seed=seed, camera=False))
+    scene = _Opaque(sc.scene)
+    truth_r = true_band_reflectance(true_p, scene.wavelengths_nm, scene.object_reflectance)
+    pipe = CubePipeline(est)
+    h, w = est.grid_shape
+    mx, my = cv2.initUndistortRectifyMap(est.K_array(), est.distortion_array(), None, est.K_array(), (w, h), cv2.CV_32FC1)
+    raw_pos = np.stack([mx.ravel(), my.ravel()], 1).astype(np.float64)[:, None]
+    n = cv2.undistortPoints(raw_pos, true_p.K_array(), true_p.distortion_array(),
+                            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12))[:, 0]
+    d_cam = np.concatenate([n, np.ones((len(n), 1))], 1)
+    d_cam /= np.linalg.norm(d_cam, axis=1, keepdims=True)
+    rng = np.random.default_rng(seed)
+    diffs = []
+    for t in times_s:
+        T_wl = sc.T_world_lidar(np.array([t]))[0]
+        raw = render_camera_frames(scene, T_wl, true_p, rng, "r1", 0, int(t * 1e9), with_rgb=False)[0][1]
+        res = pipe.process(raw.mosaic, raw.exposure_s, raw.gain, raw.bit_depth)
+        T_wc = T_wl @ inv_T(true_p.T_array())
+        dw = (d_cam @ T_wc[:3, :3].T).astype(np.float32)
+        obj = scene.cast(np.broadcast_to(T_wc[:3, 3].astype(np.float32), dw.shape).copy(), dw)["object_id"].reshape(h, w)
+        k = np.ones((5, 5), np.uint8)
+        same = cv2.erode(obj.astype(np.float32), k) == cv2.dilate(obj.astype(np.float32), k)
+        m = same & (obj >= 0) & res.valid
+        diffs.append(res.reflectance[m] - truth_r[obj[m]])
+    d = np.concatenate(diffs)
+    return {"reflectance_rms_park": float(np.sqrt(np.mean(d ** 2))),
+            "reflectance_rms_park_per_band": np.round(np.sqrt(np.mean(d ** 2, axis=0)), 5).tolist(),
+            "reflectance_park_pixels": int(len(d))}
 
 
 def throughput(profile, recording: str, n: int) -> dict:
@@ -186,6 +239,13 @@ def main(args: argparse.Namespace) -> int:
     nominal = reflectance_errors(rec, est.updated(M=start.M), {**truth, "robot": "r1"}, json.loads(Path(target).read_text()))
     result["nominal_M_reflectance_rms_targets"] = nominal["reflectance_rms_targets"]
     result["nominal_M_reflectance_rms_scene"] = nominal["reflectance_rms_scene"]
+    try:
+        result.update(park_errors(est, true_p, args.seed))
+        result["nominal_M_reflectance_rms_park"] = park_errors(est.updated(M=start.M), true_p, args.seed)[
+            "reflectance_rms_park"]
+    except (ImportError, ValueError) as e:  # the park scene is another part's; report, do not fail
+        result["reflectance_rms_park"] = None
+        print(f"park scene check skipped: {e}")
     result.update(throughput(est, rec, args.frames))
     result["cpus"] = __import__("os").cpu_count()
     result["goals"] = GOALS
