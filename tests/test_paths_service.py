@@ -72,13 +72,13 @@ def test_path_scorer_scores_builtin_and_posted_candidates_and_answers_queries(sp
     assert bad and bad[0].err is not None and "degenerate" in bad[0].err.payload.to_bytes().decode()
 
     # bad input on the topics: degenerate candidates, another robot's grid, NaN paths -> counted rejections
-    before = status_of(session, "path_scorer")["rejected"]
-    pub_cand.put(encode(degenerate))
-    pub_grid.put(encode(_grid(seq=2, robot="r2")))
+    # (one at a time: the inputs are latest-only, a newer frame would replace one not yet handled)
     nan = _candidates(seq=11)
     body = encode(nan).replace(np.float64(4.0).tobytes(), np.float64(np.nan).tobytes())
-    pub_cand.put(body)
-    st = wait_for(lambda: (s := status_of(session, "path_scorer")) and s["rejected"] >= before + 3 and s, 10)
-    assert st and st["rejected"] == before + 3, st
+    for pub, payload in ((pub_cand, encode(degenerate)), (pub_grid, encode(_grid(seq=2, robot="r2"))), (pub_cand, body)):
+        before = status_of(session, "path_scorer")["rejected"]
+        pub.put(payload)
+        st = wait_for(lambda b=before: (s := status_of(session, "path_scorer")) and s["rejected"] >= b + 1 and s, 10)
+        assert st and st["rejected"] == before + 1, st
     log = proc.log()
     assert "Traceback" not in log and "degenerate" in log and "field=robot" in log

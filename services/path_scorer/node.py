@@ -18,6 +18,7 @@ counted (``rejected``), with one WARNING line.
 """
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
@@ -135,8 +136,16 @@ class PathScorer(Service):
         return self._frame(sc, c.paths, c.seq, max(c.stamp_ns, self.grid.stamp_ns))
 
     def setup(self) -> None:
-        # compile (or load from cache) the span kernel before frames arrive
-        score_paths(paper_fan(0, 0, 0, 2.0, 4), None, np.zeros((4, 4), np.float32), np.zeros(2), 0.5, RobotProfile())
+        # compile (or load from numba's cache) the span kernel in the background: a fresh checkout
+        # compiles for seconds, and the liveliness token must not wait for it (the first frame does)
+        def warm() -> None:
+            try:
+                score_paths(paper_fan(0, 0, 0, 2.0, 4), None, np.zeros((4, 4), np.float32), np.zeros(2), 0.5, RobotProfile())
+                self.log.info("kernel_ready service=%s", self.name)
+            except Exception as e:  # never fatal: the first real call compiles again and reports
+                self.log.error("kernel_warmup_failed service=%s error=%r", self.name, e)
+
+        threading.Thread(target=warm, name="path-scorer-warmup", daemon=True).start()
 
     def status_extra(self) -> dict:
         return {"scored": self.scored, "builtin_used": self.builtin_used, "score_ms_last": round(self.score_ms_last, 3),
