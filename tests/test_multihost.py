@@ -83,6 +83,13 @@ elif a["do"] == "collect":  # (seq, receive wall time) of every frame on key for
     out["got"] = list(got)
     out["status"] = {sv: status(s, sv) for sv in a.get("status_of", [])}
     s.close()
+elif a["do"] == "loopfeed":  # a recording's sensor frames at their timing, looped and retimed (bench feeder)
+    import threading
+    from deploy.bench_pipeline import LoopFeeder
+    s = session()
+    st = LoopFeeder(a["recording"], a["seconds"])(s, threading.Event())
+    out["sent"] = st.sent; out["passes"] = st.passes
+    s.close()
 elif a["do"] == "viewer":  # what a remote viewer may and may not do
     import numpy as np
     from common.codec import encode, decode
@@ -359,6 +366,34 @@ def test_pipeline_split_over_two_vehicle_hosts_serves_the_grid_to_the_remote_vie
     assert view["grid"]["schema"] == "tta.Grid/1" and "density_kg_m2" in view["grid"]["layers"], view
     assert view["status"]["lidar_odometry"]["received"] == 10, "the viewer's put on lidar/scan reached the odometry"
     assert view["map_replies"] == 0, "the viewer may not query the map"
+
+    # cut vehicle B off for 5 s while A keeps feeding: B's map/update output resumes within 2 s of the
+    # link coming back, and the map keeper's counters show the clouds lost in between (seq gaps)
+    before = view["status"]["lidar_odometry"]["received"]
+    collector = net.probe("b", "vehicle", background=True, do="collect", key="tta/r1/map/update", seconds=22,
+                          status_of=["map_keeper", "fusion"])
+    assert json.loads(collector.stdout.readline())["ready"]
+    feeder = net.probe("a", "vehicle", background=True, do="loopfeed", recording=str(rec), seconds=14)
+    time.sleep(5.0)
+    net.link("b", False)
+    t_down = time.time()
+    time.sleep(5.0)
+    net.link("b", True)
+    t_up = time.time()
+    fed = json.loads(feeder.communicate(timeout=60)[0].strip().splitlines()[-1])
+    out, err = collector.communicate(timeout=60)
+    assert collector.returncode == 0, err[-2000:]
+    res = json.loads(out.strip().splitlines()[-1])
+    times = [t for _, t in res["got"]]
+    assert any(t < t_down for t in times), f"no map/update on B before the cut: {res['status']}"
+    after = [t for t in times if t > t_up]
+    assert after, f"no map/update on B after the link came back: {res['status']}"
+    assert after[0] - t_up < 2.0, f"B resumed {after[0] - t_up:.2f}s after the link came back"
+    mk, fu = res["status"]["map_keeper"], res["status"]["fusion"]
+    assert mk["inputs"]["cloud"]["dropped"] > 0, f"5 s without B lost no fusion/cloud? {mk}"
+    print(f"pipeline link cut 5 s: scans fed={fed['sent'].get('tta/r1/lidar/scan')} (odometry had {before} before) "
+          f"fusion published={fu['published']} map_keeper clouds received={mk['inputs']['cloud']['received']} "
+          f"lost={mk['inputs']['cloud']['dropped']} resumed_after_s={after[0] - t_up:.2f}")
     for p in (a, b):
         p.stop(signal.SIGINT)
         assert "Traceback" not in p.log()
