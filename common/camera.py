@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import tomli_w
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from common.geometry import inv_T, make_T
 
@@ -190,8 +190,11 @@ class CameraProfile(BaseModel):
             raise ValueError(f"camera profile {p}: not valid TOML ({e})") from None
         try:
             return cls.model_validate(data)
-        except ValueError as e:
-            raise ValueError(f"camera profile {p}: {e}") from None
+        except ValidationError as e:
+            first = e.errors(include_url=False)[0]
+            where = ".".join(str(x) for x in first["loc"]) or "profile"
+            more = f" (+{e.error_count() - 1} more)" if e.error_count() > 1 else ""
+            raise ValueError(f"camera profile {p}: {where}: {first['msg']}{more}") from None
 
     def updated(self, **fields) -> CameraProfile:
         """A validated copy with some fields replaced (numpy arrays allowed)."""
