@@ -79,14 +79,44 @@ class Scenario(Protocol):
 
 
 def write_frames(path: Path, frames: Iterator[tuple[str, Frame]], metadata: dict[str, str]) -> dict:
-    """Write (key, frame) pairs to an MCAP recording; returns counts per key."""
+    """Write (key, frame) pairs to an MCAP recording in order; returns counts per key.
+
+    Encoding and chunk compression run on one writer thread (bounded queue, same order, so the
+    same bytes) while the caller's generator ray-casts the next frames.
+    """
+    import queue
+    import threading
+
     from replay.recording import RecordingWriter
 
     counts: dict[str, int] = {}
-    with RecordingWriter(path, metadata=metadata) as w:
+    q: queue.Queue = queue.Queue(maxsize=16)
+    failed: list[BaseException] = []
+    done = object()
+
+    def writer() -> None:
+        try:
+            with RecordingWriter(path, metadata=metadata) as w:
+                while (item := q.get()) is not done:
+                    w.write(*item)
+        except BaseException as e:  # reported by the producer below
+            failed.append(e)
+            while q.get() is not done:  # keep draining so the producer never blocks
+                pass
+
+    th = threading.Thread(target=writer, name="sim-writer", daemon=True)
+    th.start()
+    try:
         for key, frame in frames:
-            w.write(key, frame)
+            if failed:
+                break
+            q.put((key, frame))
             counts[key] = counts.get(key, 0) + 1
+    finally:
+        q.put(done)
+        th.join()
+    if failed:
+        raise failed[0]
     return counts
 
 
