@@ -80,7 +80,7 @@ def test_evictions_and_changes_are_applied_and_full_replaces_everything():
     s = VoxelStore()
     s.apply(update([[0, 0, 0], [1, 0, 0], [2, 0, 0]], [1.0, 2.0, 3.0]))
     s.apply(update([[1, 0, 0]], [5.0], seq=1, evicted=[[2, 0, 0]]))
-    assert len(s) == 2 and dict(zip(map(tuple, s.ijk().tolist()), s.density_max.tolist())) == {(0, 0, 0): 1.0, (1, 0, 0): 5.0}
+    assert len(s) == 2 and dict(zip(map(tuple, s.ijk().tolist()), s.density_max.tolist(), strict=True)) == {(0, 0, 0): 1.0, (1, 0, 0): 5.0}
     s.apply(update([[7, 7, 7]], [9.0], seq=2, full=True))
     assert s.ijk().tolist() == [[7, 7, 7]]
     with pytest.raises(FrameError, match="beyond"):
