@@ -44,10 +44,10 @@ def check_candidates(paths: np.ndarray, n_poses: np.ndarray | None) -> tuple[np.
     if (n < 2).any() or (n > P).any():
         bad = int(np.flatnonzero((n < 2) | (n > P))[0])
         return n, f"n_poses[{bad}]={int(n[bad])}: must be within 2..{P}"
-    if not np.isfinite(paths).all():  # frames are checked already; arrays from elsewhere may not be
-        return n, f"paths: {int((~np.isfinite(paths)).sum())} non-finite coordinates"
-    if np.abs(paths[:, :, :2]).max() > 1e6:
-        return n, "paths: coordinates beyond 1e6 m"
+    if not np.abs(paths).max() <= 1e6:  # one pass: NaN and inf fail the comparison too
+        if not np.isfinite(paths).all():  # frames are checked already; arrays from elsewhere may not be
+            return n, f"paths: {int((~np.isfinite(paths)).sum())} non-finite coordinates"
+        return n, "paths: coordinates beyond 1e6 m (or yaw beyond 1e6 rad)"
     if paths.shape[2] == 2:
         zero = path_lengths(paths, n) <= 1e-9
         if zero.any():
