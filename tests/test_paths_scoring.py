@@ -141,3 +141,20 @@ def test_threaded_scoring_gives_the_same_sums():
     two = swept_density_sums(paths, None, ORIGIN, RES, P, 0.8, 1.2, UNKNOWN, threads=2)
     np.testing.assert_array_equal(one[0], two[0])
     np.testing.assert_array_equal(one[1], two[1])
+
+
+@pytest.mark.parametrize("width,length,res", [(0.45, 0.6, 0.05), (2.5, 4.5, 0.2)])  # a lawnmower, a tractor
+def test_any_robot_by_its_profile_alone_equals_reference(width, length, res):
+    rng = np.random.default_rng(int(width * 100))
+    shape = (40, 50)
+    density = _grid(9, shape=shape)
+    origin = np.array([0.0, 0.0])
+    centre = np.array([shape[1], shape[0]]) * res / 2
+    paths = np.cumsum(rng.normal(scale=3 * res, size=(3, 10, 2)), axis=1) + centre
+    fast = swept_density_sums(paths, None, origin, res, prefix_sums(density, UNKNOWN), width, length, UNKNOWN)
+    ref = reference_sums(paths, None, origin, res, density, width, length, UNKNOWN)
+    np.testing.assert_array_equal(fast[1], ref[1])
+    np.testing.assert_allclose(fast[0], ref[0], rtol=1e-9, atol=1e-6)
+    heavy = score_paths(paths, None, density, origin, res, RobotProfile(mass_kg=5000.0, width_m=width, length_m=length))
+    light = score_paths(paths, None, density, origin, res, RobotProfile(mass_kg=30.0, width_m=width, length_m=length))
+    assert np.all(heavy.alpha >= light.alpha)  # the same swept mass slows a heavier robot less (Eq. 7)
