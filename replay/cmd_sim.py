@@ -43,9 +43,12 @@ def main(args: argparse.Namespace) -> int:
     if not args.out and not args.preview:
         log.error("sim: give --out FILE.mcap and/or --preview FILE.png")
         return 2
-    robot = args.robot or os.environ.get("TTA_ROBOT") or "r1"
+    from common.cli import config_from_args
+
+    cfg = config_from_args(args)  # robot name and height (truth grid) from --robot / TTA_ROBOT / the config file
     params = SimParams.checked(scenario=args.scenario, seconds=args.seconds, seed=args.seed, speed_m_s=args.speed,
-                               robot=robot, lidar_rate_hz=args.lidar_rate, lidar_columns=args.lidar_columns,
+                               robot=cfg.robot, robot_height_m=cfg.robot_profile.height_m,
+                               lidar_rate_hz=args.lidar_rate, lidar_columns=args.lidar_columns,
                                camera=not args.no_camera, camera_profile=args.camera_profile,
                                camera_hfov_deg=args.camera_hfov_deg, truth_resolution_m=args.truth_resolution)
     if args.out and not str(args.out).endswith(".mcap"):
