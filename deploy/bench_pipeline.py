@@ -158,8 +158,12 @@ def main(args: argparse.Namespace) -> int:
     services = [s.strip() for s in args.services.split(",") if s.strip()] if args.services else None
     print(f"bench pipeline: {recording} looped for {seconds:.0f} s at {args.rate:g} Hz; logs in {args.out}/logs",
           flush=True)
-    r = run_pipeline(recording, args.out, endpoint=endpoint, services=services, sample_period_s=args.sample,
-                     progress=False, feed=feeder, drain_idle_s=3.0)
+    try:
+        r = run_pipeline(recording, args.out, endpoint=endpoint, services=services, sample_period_s=args.sample,
+                         progress=False, feed=feeder, drain_idle_s=3.0)
+    except RuntimeError as e:  # router or services did not come up
+        log.error("%s", e)
+        return 1
     last = next((t for t in ("paths_scores", "grid", "map_update", "fusion_cloud", "odom_scan")
                  if r.latency_by_stamp_ms.get(t)), None)
     scans_in = sum(n for k, n in r.play.sent.items() if k.endswith("/lidar/scan"))

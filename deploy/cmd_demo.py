@@ -233,8 +233,13 @@ def main(args: argparse.Namespace) -> int:
             endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
     services = [s.strip() for s in args.services.split(",") if s.strip()] if args.services else None
     print(f"tta demo: recording {recording}; router {endpoint}; logs in {out / 'logs'}", flush=True)
-    result = run_pipeline(recording, out, endpoint=endpoint, robot=cfg.robot, services=services, rate=rate,
-                          record_path=out / "outputs.mcap", record_topics=list(RECORDED), progress=not args.no_progress)
+    try:
+        result = run_pipeline(recording, out, endpoint=endpoint, robot=cfg.robot, services=services, rate=rate,
+                              record_path=out / "outputs.mcap", record_topics=list(RECORDED),
+                              progress=not args.no_progress)
+    except RuntimeError as e:  # router or services did not come up: say so, point at the logs
+        log.error("%s", e)
+        return 1
     info = {"scenario": args.scenario if not args.recording else None, "seed": args.seed, "recording": str(recording),
             "rate": rate, "sim_s": round(t_sim, 1), "metrics_path": str(out / "metrics.json")}
     metrics, pics = build_metrics(result, recording, info)
