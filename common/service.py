@@ -287,7 +287,9 @@ class Runner:
                     with s.lock:
                         reply = s.on_query(name, _params(query), payload)
                 data = reply if isinstance(reply, bytes | bytearray) else encode(reply)
-                query.reply(query.key_expr, bytes(data))
+                # status replies carry this service's own key: replies to a wildcard query
+                # (tta/<robot>/status/*) that all used the query's key would be consolidated into one
+                query.reply(s.keys.status(s.name) if name == "__status__" else query.key_expr, bytes(data))
             except QueryError as e:
                 s.log.warning("query_rejected service=%s queryable=%s reason=%s", s.name, name, e)
                 query.reply_err(str(e).encode())

@@ -255,7 +255,7 @@ class Launcher:
 
     def _on_status(self, query) -> None:
         try:
-            query.reply(query.key_expr, json.dumps(self.status()).encode())
+            query.reply(self.keys.status("launcher"), json.dumps(self.status()).encode())
         except Exception as e:  # never raise into Zenoh
             log.error("status_failed error=%r", e)
 

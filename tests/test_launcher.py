@@ -117,3 +117,14 @@ def test_launcher_starts_the_config_s_services_or_the_whole_pipeline(monkeypatch
     assert set(everything.services) | set(everything.missing) == set(PIPELINE)
     argv = chosen.service_argv("relay")
     assert argv[1:5] == ["-m", "common.cli", "run", "relay"] and "--connect" in argv
+
+
+def test_a_wildcard_status_query_gets_one_reply_per_service(up):
+    """Each status reply carries its own key, so `tta status` (status/*) sees every service."""
+    from common.cmd_status import query_status
+    from common.keys import Keys
+
+    proc, session, _ = up
+    names, status = query_status(session, Keys("r1"), timeout=5.0)
+    assert {"relay", "launcher"} <= set(status), (names, sorted(status))
+    assert status["relay"]["service"] == "relay" and "restarts" in status["launcher"]
