@@ -33,8 +33,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--recording", default=None, help="MCAP with lidar/scan and truth/pose (tta sim --scenario park)")
     p.add_argument("--ouster", action="store_true", help="also run the real Ouster OS1-128 frames")
     p.add_argument("--robot", dest="bench_robot", default="r1")
-    p.add_argument("--max-range", type=float, default=100.0, help="metres (voxel = max range / 100)")
-    p.add_argument("--voxel", type=float, default=None, help="KISS-ICP voxel size, metres")
+    p.add_argument("--max-range", type=float, default=100.0, help="metres")
+    p.add_argument("--voxel", type=float, default=OdometryConfig.voxel_size_m,
+                   help="KISS-ICP voxel size, metres (0 = KISS-ICP's max range / 100)")
+    p.add_argument("--iterations", type=int, default=OdometryConfig.max_num_iterations, help="ICP iteration cap")
     p.add_argument("--no-deskew", action="store_true")
     p.add_argument("--initial-threshold", type=float, default=None, help="KISS-ICP initial sigma, metres")
     p.add_argument("--threads", type=int, default=None, help="KISS-ICP threads (0 = all)")
@@ -98,7 +100,8 @@ def _config(args) -> OdometryConfig:
         extra["initial_threshold_m"] = args.initial_threshold
     if args.threads is not None:
         extra["max_num_threads"] = args.threads
-    return OdometryConfig(max_range_m=args.max_range, voxel_size_m=args.voxel, deskew=not args.no_deskew, **extra)
+    return OdometryConfig(max_range_m=args.max_range, voxel_size_m=args.voxel or None, deskew=not args.no_deskew,
+                          max_num_iterations=args.iterations, **extra)
 
 
 def run_recording(args) -> dict:
@@ -121,12 +124,13 @@ def run_recording(args) -> dict:
     if len(seqs) < 3:
         raise ValueError(f"{args.recording}: needs lidar/scan and truth/pose frames (found {len(seqs)} pairs)")
     odo = LidarOdometry(_config(args))
-    est, gt, times, npts, degenerate = [], [], [], [], 0
+    est, gt, times, cpu, npts, degenerate = [], [], [], [], [], 0
     for i, q in enumerate(seqs):
         s = scans[q]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         r = odo.register(s.points, s.point_time_s, s.stamp_ns, s.seq)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
         if not isinstance(r, OdometryResult):
             continue
         est.append(r.T_world_lidar)
@@ -145,6 +149,7 @@ def run_recording(args) -> dict:
     t = np.array(times)
     return {"frames": len(est), "hz": float(len(t) / t.sum()), "ms_p50": float(np.median(t) * 1e3),
             "ms_p95": float(np.percentile(t, 95) * 1e3), "points_per_scan": float(np.mean(npts)),
+            "cpu_ms_per_scan": float(np.mean(cpu) * 1e3),
             "ate_m": ate, "ate_first_m": ate_first, "drift_pct": drift, "rot_drift_deg_m": rot, "segments": nseg,
             "segment_lengths_m": lengths, "distance_m": dist, "end_error_m": end_err,
             "end_error_pct": 100 * end_err / max(dist, 1e-9), "degenerate_scans": degenerate,
@@ -159,7 +164,8 @@ def run_ouster(args) -> dict:
         raise FileNotFoundError(f"{OUSTER}: Ouster frames or poses missing")
     gt = np.loadtxt(poses_f).reshape(-1, 3, 4)
     gt = np.concatenate([gt, np.tile([[[0, 0, 0, 1.0]]], (len(gt), 1, 1))], axis=1)
-    odo = LidarOdometry(OdometryConfig(max_range_m=args.max_range, voxel_size_m=args.voxel, deskew=False, min_points=100))
+    odo = LidarOdometry(OdometryConfig(max_range_m=args.max_range, voxel_size_m=args.voxel or None, deskew=False,
+                                       max_num_iterations=args.iterations, min_points=100))
     est, times = [], []
     for k, f in enumerate(files):
         pts = np.load(f)
@@ -189,7 +195,7 @@ def main(args: argparse.Namespace) -> int:
         result.update(r)
         result["recording"] = str(args.recording)
         print(f"park: {r['frames']} scans, {r['points_per_scan']:.0f} points/scan, {r['hz']:.1f} Hz "
-              f"(p95 {r['ms_p95']:.0f} ms), ATE {r['ate_m']:.3f} m, drift {r['drift_pct']:.2f} % over "
+              f"(p95 {r['ms_p95']:.0f} ms, CPU {r['cpu_ms_per_scan']:.0f} ms/scan), ATE {r['ate_m']:.3f} m, drift {r['drift_pct']:.2f} % over "
               f"{r['segment_lengths_m']} m segments, end error {r['end_error_m']:.2f} m of {r['distance_m']:.1f} m, "
               f"degenerate {r['degenerate_scans']}, resets {r['resets']}")
     if args.ouster:

@@ -2,7 +2,7 @@
 and ``odom/scan`` (DeskewedScan, ``scan_seq`` = the scan's seq), KISS-ICP underneath.
 
 Options (``--opt key=value``; any field of :class:`OdometryConfig`): ``max_range_m`` (default 100,
-the XT-32 reaches 120), ``voxel_size_m`` (default max range / 100), ``deskew``, ``min_points``,
+the XT-32 reaches 120), ``voxel_size_m`` (default 0.5; null = max range / 100), ``deskew``, ``min_points``,
 ``max_speed_m_s``, ``max_rate_rad_s``, ``gap_reset_s``, ``degenerate_condition``, ``depth`` (FIFO).
 Skipped scans (duplicate, out of order, too few points) are counted in the status ``extra`` and
 logged once each; resets (gap, jump, NaN pose) are logged with their reason and published with

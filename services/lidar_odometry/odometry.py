@@ -78,7 +78,13 @@ def se3_log(T: np.ndarray) -> np.ndarray:
 
 @dataclass
 class OdometryConfig:
-    """Odometry settings; defaults follow KISS-ICP (voxel = max range / 100) and an XT-32 on a UGV.
+    """Odometry settings for an XT-32 on a UGV, starting from KISS-ICP's defaults.
+
+    Measured on the park scenario (``tta bench odometry``): agricultural scenes are near-field
+    (median range ~7 m), so a 0.5 m voxel halves the drift of KISS-ICP's max-range/100 rule (1 m);
+    ICP iterations are capped at 10 (KISS-ICP allows 500): 5, 10 and 100 gave the same drift there
+    while the iterations were most of the time per scan; 8 points per map voxel (KISS-ICP: 20) cut
+    the CPU time by a fifth at the same drift. ``voxel_size_m=None`` = max range / 100.
 
     ``max_speed_m_s`` / ``max_rate_rad_s`` bound a plausible motion (a jump beyond them resets);
     ``gap_reset_s``: a time gap longer than this resets (the velocity prior means nothing then);
@@ -87,16 +93,16 @@ class OdometryConfig:
 
     max_range_m: float = 100.0
     min_range_m: float = 0.5
-    voxel_size_m: float | None = None
+    voxel_size_m: float | None = 0.5
     deskew: bool = True
     min_points: int = 200
-    max_points_per_voxel: int = 20
+    max_points_per_voxel: int = 8
     max_speed_m_s: float = 10.0
     max_rate_rad_s: float = 4.0
     gap_reset_s: float = 1.0
     degenerate_condition: float = 100.0
     max_num_threads: int = 0
-    max_num_iterations: int = 100  # KISS-ICP allows 500; on park scans 100 gave the same poses, 2x faster
+    max_num_iterations: int = 10
     convergence_criterion: float = 1e-4
     initial_threshold_m: float = 2.0
     min_motion_th_m: float = 0.1
