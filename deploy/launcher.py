@@ -10,8 +10,8 @@ already runs), then ``tta run <service>`` for each chosen service, and supervise
   for ``liveliness_timeout_s`` is treated as hung and restarted;
 - services whose node module does not exist yet are reported (``missing``), never silently skipped;
 - :meth:`Launcher.shutdown` sends SIGTERM to every service, then to the router, and SIGKILL to what
-  is left after ``grace_s``. Children also get ``PR_SET_PDEATHSIG`` so that a launcher killed with
-  SIGKILL leaves no orphan behind.
+  is left after ``grace_s``. Children also get ``PR_SET_PDEATHSIG`` (SIGKILL) so that a launcher
+  killed with SIGKILL leaves no orphan behind.
 
 The launcher answers ``tta/<robot>/status/launcher`` (JSON: children, restarts, missing) so that
 ``tta status`` and tests see the supervision state over Zenoh.
@@ -44,8 +44,10 @@ _PR_SET_PDEATHSIG = 1
 
 
 def _die_with_parent() -> None:  # runs in the child between fork and exec
+    # SIGKILL, not SIGTERM: with the launcher gone nobody escalates, and a process stuck in its
+    # Zenoh session close (seen with a Python router whose peers had died) would stay forever
     try:
-        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
     except Exception:
         pass
 

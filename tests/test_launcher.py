@@ -33,10 +33,24 @@ def up(tmp_path):
                 env={"TTA_CONFIG": ""})
     assert proc.wait_log("tta up: ready", 40), proc.log()
     session = open_session(ZenohSettings(mode="peer", connect=[endpoint]))
+    children = psutil.Process(proc.pid).children(recursive=True)
     yield proc, session, tmp_path / "logs"
     session.close()
     if proc.alive():
-        proc.stop(signal.SIGKILL)
+        proc.stop(signal.SIGINT, timeout=15)
+    children += [c for c in psutil.process_iter() if c.pid not in {x.pid for x in children}
+                 and any(f"127.0.0.1:{endpoint.rsplit(':', 1)[1]}" in a for a in _cmdline(c))]
+    _, left = psutil.wait_procs(children, timeout=5)
+    for c in left:
+        c.kill()
+    assert not left, f"processes outlived the launcher: {[(c.pid, _cmdline(c)) for c in left]}"
+
+
+def _cmdline(p: psutil.Process) -> list[str]:
+    try:
+        return p.cmdline()
+    except psutil.Error:
+        return []
 
 
 def test_backoff_doubles_from_initial_up_to_the_cap():
