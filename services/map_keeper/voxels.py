@@ -37,7 +37,11 @@ def pack_ijk(ijk: np.ndarray) -> np.ndarray:
 def unpack_keys(keys: np.ndarray) -> np.ndarray:
     """(N,) int64 keys → (N, 3) int32 voxel indices."""
     k = np.asarray(keys, np.int64)
-    return np.stack([(k >> (2 * BITS)) & MASK, (k >> BITS) & MASK, k & MASK], axis=1).astype(np.int32) - BIAS
+    out = np.empty((len(k), 3), np.int32)
+    out[:, 0] = (k >> (2 * BITS)) - BIAS  # keys are non-negative: the top field needs no mask
+    out[:, 1] = ((k >> BITS) & MASK) - BIAS
+    out[:, 2] = (k & MASK) - BIAS
+    return out
 
 
 def logit(p: np.ndarray) -> np.ndarray:
@@ -265,10 +269,11 @@ class VoxelMap:
         lo, hi = np.clip(lo, -BIAS, BIAS - 1), np.clip(hi, -BIAS, BIAS - 1)
         a = np.searchsorted(self.keys, pack_ijk(np.array([[lo[0], -BIAS, -BIAS]])))[0]
         b = np.searchsorted(self.keys, pack_ijk(np.array([[hi[0], BIAS - 1, BIAS - 1]])), side="right")[0]
-        idx = np.arange(a, b)
-        ijk = unpack_keys(self.keys[a:b])
-        m = np.all((ijk >= lo) & (ijk <= hi), axis=1)
-        return self._view(idx[m])
+        k = self.keys[a:b]
+        j = ((k >> BITS) & MASK) - BIAS
+        z = (k & MASK) - BIAS
+        m = (j >= lo[1]) & (j <= hi[1]) & (z >= lo[2]) & (z <= hi[2])
+        return self._view(a + np.flatnonzero(m))
 
     def everything(self) -> VoxelView:
         return self._view(np.arange(len(self.keys)))
