@@ -139,6 +139,7 @@ class Service:
         self.lock = threading.RLock()  # held around on_frame/on_tick/on_query
         self._publishers: dict[str, Any] = {}
         self._origin_ns = 0
+        self._newest_origin_ns = 0  # origin of the newest input handled: what a timer-driven output reflects
 
     # --- to implement -------------------------------------------------------------------------
     def setup(self) -> None:
@@ -343,6 +344,7 @@ class Runner:
         ic.last_seq = frame.seq
         t0 = time.perf_counter()
         s._origin_ns = origin_ns
+        s._newest_origin_ns = max(s._newest_origin_ns, origin_ns)
         try:
             with s.lock:
                 s.on_frame(name, frame)
@@ -377,11 +379,14 @@ class Runner:
                 if next_tick < time.monotonic():
                     next_tick = time.monotonic() + period
                 try:
+                    s._origin_ns = s._newest_origin_ns  # outputs of a tick carry the newest data's origin
                     with s.lock:
                         s.on_tick()
                 except Exception as e:
                     s.counters.errors += 1
                     s.log.error("tick_failed service=%s error=%r", s.name, e)
+                finally:
+                    s._origin_ns = 0
 
     def stop(self, *_: Any) -> None:
         self.stop_event.set()

@@ -106,3 +106,13 @@ def test_an_evicted_obstacle_leaves_its_cell_and_a_tile_with_few_points_borrows_
     _, L = b.build(np.array([10.0, 2.5]))
     assert L["density_kg_m2"][rc] == 300.0 and L["known"][rc] == 0  # nothing observed there any more
     assert fill_value("density_kg_m2", 300.0) == 300.0 and np.isnan(fill_value("ground_z", 300.0))
+
+
+def test_ground_refit_with_no_points_is_a_no_op_not_an_error():
+    """A map update that leaves no column points (everything evicted) used to raise in zip()."""
+    from services.grid_publisher.ground import GroundModel, GroundSettings
+
+    model = GroundModel(GroundSettings())
+    model.refit(np.zeros((0, 3)))
+    model.refit(np.zeros((0, 3)), tiles=set())
+    assert model.fits == 0

@@ -84,7 +84,7 @@ class GroundModel:
         order = np.argsort(key, kind="stable")
         ks = key[order]
         starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]]) if len(ks) else np.zeros(0, np.int64)
-        ends = np.r_[starts[1:], len(ks)]
+        ends = np.r_[starts[1:], len(ks)] if len(ks) else np.zeros(0, np.int64)  # no points: no tiles
         present = set()
         for a, b in zip(starts, ends, strict=True):  # one Open3D call per tile, not per point
             idx = order[a:b]
