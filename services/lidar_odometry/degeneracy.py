@@ -50,7 +50,7 @@ def assess_degeneracy(points: np.ndarray, threshold: float = 100.0, k: int = 12,
     if len(p) > max_points:
         p = p[:: int(np.ceil(len(p) / max_points))]
     if len(p) < max(k, 6):
-        return DegeneracyReport(True, float("inf"), np.zeros(6), np.zeros(6))
+        return DegeneracyReport(True, 1e12, np.zeros(6), np.zeros(6))  # no geometry: worst, but finite
     H = plane_hessian(p, surface_normals(p, k))
     w, V = np.linalg.eigh(H)
     lam_min = max(float(w[0]), 1e-12)
