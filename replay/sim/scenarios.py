@@ -251,9 +251,11 @@ SCENARIOS: dict[str, Callable[[SimParams], Scenario]] = {
     "park": ParkScenario,
 }
 
-# --- other scenarios register here, one line each ------------------------------------------------
-# the camera engineer's calibration sequences (replay/sim/calibration.py):
-from replay.sim.calibration import CalibrationScenario; SCENARIOS["calibration"] = CalibrationScenario  # noqa: E402, E702
+# --- other scenarios register here ---------------------------------------------------------------
+# (imported here, after SCENARIOS, because calibration.py builds on this module's Scenario types)
+from replay.sim.calibration import CalibrationScenario  # noqa: E402
+
+SCENARIOS["calibration"] = CalibrationScenario
 
 
 def make_scenario(params: SimParams) -> Scenario:
