@@ -42,6 +42,19 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--log-level", default=os.environ.get("TTA_LOG_LEVEL", "INFO"))
 
 
+def add_common_arguments_after_subcommand(sp: argparse.ArgumentParser) -> None:
+    """For verbs with sub-commands (``tta grid get``, ``tta bench paths``): accept the common flags
+    after the sub-command too, with SUPPRESSed defaults so flags given before it are not overwritten."""
+    scratch = argparse.ArgumentParser(add_help=False)
+    add_common_arguments(scratch)
+    group = sp.add_argument_group("zenoh and robot (may also follow the sub-command)")
+    for a in scratch._actions:
+        if any(o in sp._option_string_actions for o in a.option_strings):
+            continue  # the sub-command defines this flag itself
+        a.default = argparse.SUPPRESS
+        group._add_action(a)
+
+
 def config_from_args(args: argparse.Namespace):
     """The validated TtaConfig for a verb's parsed arguments."""
     from common.config import load_config

@@ -29,6 +29,8 @@ BENCHES: dict[str, str] = {
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from common.cli import add_common_arguments_after_subcommand
+
     sub = p.add_subparsers(dest="bench", required=True, metavar="WHAT")
     for name, module_name in BENCHES.items():
         try:
@@ -42,6 +44,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                             formatter_class=argparse.RawDescriptionHelpFormatter)
         sp.add_argument("--json", default=None, help="write the results to this JSON file")
         module.add_arguments(sp)
+        add_common_arguments_after_subcommand(sp)
         sp.set_defaults(_module=module)
 
 

@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from common.cli import add_common_arguments_after_subcommand
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="action", required=True, metavar="ACTION")
@@ -25,18 +27,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--png", default=None, help="also draw the layers to this PNG")
     g.add_argument("--no-compress", action="store_true", help="ask for an uncompressed reply")
     g.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the reply")
-    _common_after_action(g)
-
-
-def _common_after_action(sp: argparse.ArgumentParser) -> None:
-    """Accept the common flags (--connect, --robot, ...) after the action too; SUPPRESS defaults so
-    flags given before the action are not overwritten."""
-    from common.cli import add_common_arguments
-
-    before = len(sp._actions)
-    add_common_arguments(sp)
-    for a in sp._actions[before:]:
-        a.default = argparse.SUPPRESS
+    add_common_arguments_after_subcommand(g)
 
 
 def query_params(window: str | None, layers: str, compress: bool) -> str:

@@ -13,6 +13,8 @@ import argparse
 import sys
 import time
 
+from common.cli import add_common_arguments_after_subcommand
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="what", required=True, metavar="WHAT")
@@ -27,18 +29,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         s.add_argument("--timeout", type=float, default=10.0, help="--live: seconds to wait")
         if name == "scores":
             s.add_argument("--score", action="store_true", help="score the built-in fan when there are no scores")
-        _common_after_action(s)
-
-
-def _common_after_action(sp: argparse.ArgumentParser) -> None:
-    """Accept the common flags (--connect, --robot, ...) after the action too; SUPPRESS defaults so
-    flags given before the action are not overwritten."""
-    from common.cli import add_common_arguments
-
-    before = len(sp._actions)
-    add_common_arguments(sp)
-    for a in sp._actions[before:]:
-        a.default = argparse.SUPPRESS
+        add_common_arguments_after_subcommand(s)
 
 
 def _from_recording(path: str, robot: str, grid_topic: str):
