@@ -49,6 +49,7 @@ class VoxelStore:
     def __init__(self) -> None:
         self.voxel_size_m: float | None = None
         self.class_names: list[str] = []
+        self.last_membership_ijk = np.zeros((0, 3), np.int64)
         self.clear()
 
     def clear(self) -> None:
@@ -66,9 +67,11 @@ class VoxelStore:
         """(M, 3) int32 voxel indices, in key order."""
         return self.ijk_
 
-    def apply(self, up: MapUpdate) -> np.ndarray | None:
+    def apply(self, up: MapUpdate, min_hits: int = 1) -> np.ndarray | None:
         """Apply one update; returns the (M, 3) ijk of changed/evicted voxels (None = everything
-        changed). Raises FrameError for indices beyond ±2^20 voxels."""
+        changed). ``last_membership_ijk`` is then the (M, 3) ijk of the voxels that entered or left
+        the set of voxels with at least ``min_hits`` hits (inserted, evicted, hits crossing it).
+        Raises FrameError for indices beyond ±2^20 voxels."""
         for name in ("ijk", "evicted_ijk"):
             a = getattr(up, name)
             if len(a) and np.abs(a.astype(np.int64)).max() >= _LIM:
@@ -91,10 +94,13 @@ class VoxelStore:
             self.clear()
             everything = True
         ev = pack_ijk(up.evicted_ijk) if len(up.evicted_ijk) else np.zeros(0, np.int64)
+        member = [np.zeros((0, 3), np.int64)]
         if len(ev) and len(self.keys):  # evictions: one compaction pass
             pos = np.minimum(np.searchsorted(self.keys, ev), len(self.keys) - 1)
             hit = pos[self.keys[pos] == ev]
             if len(hit):
+                hit = np.unique(hit)
+                member.append(self.ijk_[hit][self.hits[hit] >= min_hits].astype(np.int64))
                 keep = np.ones(len(self.keys), bool)
                 keep[hit] = False
                 for f in ("keys",) + self.FIELDS:
@@ -105,14 +111,18 @@ class VoxelStore:
         found = at < len(self.keys)
         found[found] = self.keys[at[found]] == new_keys[found]
         if found.any():  # re-observed voxels: overwritten in place
+            flip = (self.hits[at[found]] >= min_hits) != (vals["hits"][found] >= min_hits)
+            member.append(vals["ijk_"][found][flip].astype(np.int64))
             for f, v in vals.items():
                 getattr(self, f)[at[found]] = v[found]
         fresh = ~found
         if fresh.any():  # new voxels: inserted in key order
+            member.append(vals["ijk_"][fresh][vals["hits"][fresh] >= min_hits].astype(np.int64))
             a = at[fresh]
             self.keys = np.insert(self.keys, a, new_keys[fresh])
             for f, v in vals.items():
                 setattr(self, f, np.insert(getattr(self, f), a, v[fresh], axis=0))
+        self.last_membership_ijk = np.concatenate(member)
         if everything:
             return None
         return np.concatenate([up.ijk, up.evicted_ijk]).astype(np.int64)
@@ -128,11 +138,72 @@ class GridSettings:
     max_ground_tol_m: float = 0.35     # cap of the adaptive band
     ground_refit_s: float = 2.0        # dirty ground tiles are refitted at most this often (the ground changes slowly)
     min_hits: int = 1
+    incremental: bool = True           # False: every build recomputes the window from all voxels (the reference)
     ground: GroundSettings = field(default_factory=GroundSettings)
 
 
+_CELL_LAYERS = ("density_kg_m2", "known", "max_height", "p_plants", "class")  # computed from the column's voxels
+_TK = 1_000_003  # tile key = tx * _TK + ty
+
+
+class _WorldLayers:
+    """Per-cell layers on the world cell lattice (cell (R, C) covers x ∈ [C·res, +res), y ∈ [R·res, +res)),
+    dense over a box [r0, r0 + H) × [c0, c0 + W) that covers every voxel's cells and every ground tile;
+    cells outside the box are unknown (and have no ground)."""
+
+    def __init__(self, unknown_kg_m2: float):
+        self.unknown = unknown_kg_m2
+        self.r0 = self.c0 = 0
+        self.a = empty_layers(0, 0, unknown_kg_m2)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.a["known"].shape
+
+    def covers(self, rmin: int, rmax: int, cmin: int, cmax: int) -> bool:
+        H, W = self.shape
+        return H > 0 and rmin >= self.r0 and cmin >= self.c0 and rmax < self.r0 + H and cmax < self.c0 + W
+
+    def realloc(self, rmin: int, rmax: int, cmin: int, cmax: int, margin: int = 64) -> None:
+        """New box [rmin − margin, rmax + margin] × [cmin − margin, cmax + margin]; the overlap is kept."""
+        r0, c0 = rmin - margin, cmin - margin
+        H, W = rmax - rmin + 1 + 2 * margin, cmax - cmin + 1 + 2 * margin
+        new = empty_layers(H, W, self.unknown)
+        oh, ow = self.shape
+        rr0, rr1 = max(r0, self.r0), min(r0 + H, self.r0 + oh)
+        cc0, cc1 = max(c0, self.c0), min(c0 + W, self.c0 + ow)
+        if rr0 < rr1 and cc0 < cc1:
+            for k in new:
+                new[k][rr0 - r0:rr1 - r0, cc0 - c0:cc1 - c0] = self.a[k][rr0 - self.r0:rr1 - self.r0, cc0 - self.c0:cc1 - self.c0]
+        self.a, self.r0, self.c0 = new, r0, c0
+
+    def flat_index(self, R: np.ndarray, C: np.ndarray) -> np.ndarray:
+        """Flat index into the box of cells (R, C); −1 outside."""
+        H, W = self.shape
+        r, c = R - self.r0, C - self.c0
+        ok = (r >= 0) & (r < H) & (c >= 0) & (c < W)
+        return np.where(ok, r * W + c, -1)
+
+    def crop(self, R0: int, C0: int, n: int) -> dict[str, np.ndarray]:
+        out = empty_layers(n, n, self.unknown)
+        H, W = self.shape
+        rr0, rr1 = max(R0, self.r0), min(R0 + n, self.r0 + H)
+        cc0, cc1 = max(C0, self.c0), min(C0 + n, self.c0 + W)
+        if rr0 < rr1 and cc0 < cc1:
+            for k in out:
+                out[k][rr0 - R0:rr1 - R0, cc0 - C0:cc1 - C0] = self.a[k][rr0 - self.r0:rr1 - self.r0, cc0 - self.c0:cc1 - self.c0]
+        return out
+
+
 class GridBuilder:
-    """Keeps the voxel store and the ground model; ``build(robot_xy)`` makes the layers."""
+    """Keeps the voxel store and the ground model; ``build(robot_xy)`` makes the layers.
+
+    Incremental (``settings.incremental``, the default): the per-cell layers live on the world cell
+    lattice (:class:`_WorldLayers`); a build recomputes only the cells of the voxel columns touched by
+    the MapUpdates applied since the last build, plus every cell of the tiles whose ground plane or
+    ground band changed, and the robot-centred window is a crop of that state. The result equals
+    :meth:`full_layers` (the window recomputed from all voxels) exactly — see tests/test_grid_incremental.py.
+    """
 
     def __init__(self, settings: GridSettings | None = None):
         self.s = settings or GridSettings()
@@ -140,14 +211,29 @@ class GridBuilder:
         self.ground = GroundModel(self.s.ground)
         self._dirty: set[tuple[int, int]] | None = None  # None = refit every tile
         self._all_dirty = True
-        self._gz_cache: tuple | None = None
         self._last_refit = -1e18
+        # incremental state
+        self.world = _WorldLayers(self.s.unknown_kg_m2)
+        self._rebuild = True                      # next build recomputes every cell
+        self._dirty_cols: list[np.ndarray] = []   # (M, 2) voxel columns touched since the last build
+        self._member_cols: list[np.ndarray] = []  # (M, 2) columns whose kept-voxel set changed (bands may move)
+        self._band: dict[int, float] = {}         # tile key -> ground band (m)
+        self._gz_version = -1
+        self.cells_recomputed = 0                 # cells recomputed by the last build (all cells on a rebuild)
 
     def apply(self, up: MapUpdate) -> None:
-        changed = self.store.apply(up)
+        n_before = len(self.store)
+        changed = self.store.apply(up, min_hits=self.s.min_hits)
         if changed is None:
             self._all_dirty = True
+            self._rebuild = True
+            self._dirty_cols, self._member_cols = [], []
             return
+        if not self._rebuild and len(changed):
+            self._dirty_cols.append(changed[:, :2])
+            self._member_cols.append(self.store.last_membership_ijk[:, :2])
+        if n_before and not len(self.store):
+            self._rebuild = True
         if self._all_dirty or not len(changed):
             return
         vs = self.store.voxel_size_m
@@ -187,108 +273,341 @@ class GridBuilder:
 
     def origin_for(self, robot_xy: np.ndarray) -> tuple[np.ndarray, int]:
         """Grid origin (snapped to the resolution lattice) and side in cells for a robot position."""
-        res = self.s.resolution_m
-        n = int(round(self.s.size_m / res))
-        origin = np.round((np.asarray(robot_xy, np.float64) - 0.5 * n * res) / res) * res
+        origin, n, _ = self._window(robot_xy)
         return origin, n
 
-    def build(self, robot_xy: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        """(origin_xy, layers) of the grid centred on ``robot_xy`` (world metres)."""
+    def _window(self, robot_xy: np.ndarray) -> tuple[np.ndarray, int, np.ndarray]:
+        """(origin_xy, side in cells, world cell (col, row) of the window's cell (0, 0))."""
+        res = self.s.resolution_m
+        n = int(round(self.s.size_m / res))
+        K = np.round((np.asarray(robot_xy, np.float64) - 0.5 * n * res) / res)
+        return K * res, n, K.astype(np.int64)
+
+    # --- shared per-cell kernels (the full and the incremental build use the same ones) ---------
+    def _pairs(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(voxel index, world row R, world col C) of every (voxel, cell) pair of the voxels ``idx``
+        (in key order): a voxel's xy square gives the cells whose centres its sub-samples fall in."""
+        vs, res = self.store.voxel_size_m, self.s.resolution_m
+        ijk = self.store.ijk_[idx]
+        sub = max(1, int(round(vs / res)))
+        offs = (np.arange(sub) + 0.5) * (vs / sub)
+        ox, oy = np.meshgrid(offs, offs, indexing="xy")
+        C = np.floor(((ijk[:, 0] * vs)[:, None] + ox.ravel()[None, :]) / res).astype(np.int64).ravel()
+        R = np.floor(((ijk[:, 1] * vs)[:, None] + oy.ravel()[None, :]) / res).astype(np.int64).ravel()
+        return np.repeat(idx, sub * sub), R, C
+
+    def _tile_keys(self, R: np.ndarray, C: np.ndarray) -> np.ndarray:
+        res = self.s.resolution_m
+        tx, ty = self.ground.tile_of((C + 0.5) * res, (R + 0.5) * res)
+        return tx * _TK + ty
+
+    def _ground_at(self, R: np.ndarray, C: np.ndarray) -> np.ndarray:
+        """Ground z (float32, as in the ground_z layer) at the centres of cells (R, C)."""
+        res = self.s.resolution_m
+        x, y = np.broadcast_arrays((C + 0.5) * res, (R + 0.5) * res)
+        return self.ground.height(x, y).astype(np.float32)
+
+    def _height(self, v: np.ndarray, g: np.ndarray) -> np.ndarray:
+        vs = self.store.voxel_size_m
+        return (self.store.ijk_[v, 2] + 0.5) * vs - g
+
+    def _reduce(self, cell: np.ndarray, ncell: int, v: np.ndarray, h: np.ndarray, tol: np.ndarray) -> dict[str, np.ndarray]:
+        """Per cell (index ``cell`` < ``ncell``) of its pairs: the layers of DESIGN §1.6 (flat arrays)."""
+        s, st, vs = self.s, self.store, self.store.voxel_size_m
+        flat = {k: a.reshape(-1) for k, a in empty_layers(1, ncell, s.unknown_kg_m2).items() if k != "ground_z"}
+        is_ground = h <= tol
+        is_obst = (~is_ground) & (h - 0.5 * vs < s.robot_height_m)  # any part of the voxel below the robot's top
+        keep = is_ground | is_obst
+        cell, v, h, ob = cell[keep], v[keep], h[keep], is_obst[keep]
+        dens = st.density_max[v]
+        flat["known"][cell] = 1.0
+        density = np.full(ncell, -np.inf, np.float32)
+        np.maximum.at(density, cell[ob], dens[ob])
+        has_ob = np.isfinite(density)
+        known = flat["known"] > 0
+        flat["density_kg_m2"][known] = 0.0
+        flat["density_kg_m2"][has_ob] = density[has_ob]
+        top = np.full(ncell, -np.inf, np.float32)
+        np.maximum.at(top, cell[ob], (h[ob] + 0.5 * vs).astype(np.float32))
+        flat["max_height"][known] = 0.0
+        flat["max_height"][has_ob] = top[has_ob]
+        # semantics of the densest voxel: obstacles where there are some, else the ground voxels
+        gd = np.full(ncell, -np.inf, np.float32)
+        gr = ~ob
+        np.maximum.at(gd, cell[gr], dens[gr])
+        best = np.where(has_ob, density, gd)
+        win = dens >= best[cell]
+        win &= np.where(has_ob[cell], ob, True)
+        flat["p_plants"][cell[win]] = st.p_plants[v[win]]
+        flat["class"][cell[win]] = st.class_id[v[win]].astype(np.float32)
+        return flat
+
+    # --- the reference: the window from all voxels ----------------------------------------------
+    def full_layers(self, robot_xy: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """(origin_xy, layers) of the window centred on ``robot_xy`` recomputed from every voxel with
+        the current ground model (no refit). The ground band of a tile is taken over the whole tile."""
         s = self.s
         res = s.resolution_m
-        origin, n = self.origin_for(robot_xy)
+        origin, n, K = self._window(robot_xy)
         layers = empty_layers(n, n, s.unknown_kg_m2)
         st = self.store
         if not len(st):
             return origin, layers
         vs = st.voxel_size_m
-        ijk_all = st.ijk()
-        self._refit_ground(ijk_all)
-        # voxels whose xy square touches the window
-        lo = np.floor((origin - vs) / vs).astype(np.int64)
-        hi = np.ceil((origin + n * res + vs) / vs).astype(np.int64)
+        cols, rows = K[0] + np.arange(n), K[1] + np.arange(n)
+        layers["ground_z"][:] = self._ground_at(rows[:, None], cols[None, :])
+        # voxels whose xy square touches the window or a tile that does (whole tiles: their ground bands)
+        pad = s.ground.tile_m + 2 * vs
+        lo = np.floor((origin - pad) / vs).astype(np.int64)
+        hi = np.ceil((origin + n * res + pad) / vs).astype(np.int64)
+        ijk_all = st.ijk_
         m = ((ijk_all[:, 0] >= lo[0]) & (ijk_all[:, 0] <= hi[0]) & (ijk_all[:, 1] >= lo[1]) & (ijk_all[:, 1] <= hi[1])
              & (st.hits >= s.min_hits))
-        ijk = ijk_all[m]
-        if not len(ijk):
+        v, R, C = self._pairs(np.flatnonzero(m))
+        if not len(v):
             return origin, layers
-        dens, pp, cls = st.density_max[m], st.p_plants[m], st.class_id[m]
-        # voxel xy squares -> the cells whose centres they contain (a voxel at least a cell wide covers several)
+        h = self._height(v, self._ground_at(R, C))
+        tkey = self._tile_keys(R, C)
+        tol = self._band_of(h, tkey)
+        row, col = R - K[1], C - K[0]
+        inside = (col >= 0) & (col < n) & (row >= 0) & (row < n)
+        flat = self._reduce((row * n + col)[inside], n * n, v[inside], h[inside], tol[inside])
+        for k, a in flat.items():
+            layers[k][:] = a.reshape(n, n)
+        return origin, layers
+
+    def _band_of(self, h: np.ndarray, tkey: np.ndarray) -> np.ndarray:
+        """Ground band per pair from the pairs of whole tiles (see :func:`tile_bands`)."""
+        uk, band, inv = tile_bands(h, tkey, self.store.voxel_size_m, self.s)
+        return band[inv]
+
+    # --- the incremental build ------------------------------------------------------------------
+    def build(self, robot_xy: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """(origin_xy, layers) of the grid centred on ``robot_xy`` (world metres)."""
+        st = self.store
+        if not len(st):
+            self._rebuild = True
+            self.world = _WorldLayers(self.s.unknown_kg_m2)
+            origin, n, _ = self._window(robot_xy)
+            return origin, empty_layers(n, n, self.s.unknown_kg_m2)
+        before = dict(self.ground.planes)
+        version = self.ground.version
+        self._refit_ground(st.ijk_)
+        if not self.s.incremental:
+            return self.full_layers(robot_xy)
+        changed_tiles: set[int] = set()
+        if self.ground.version != version:
+            for t in set(before) | set(self.ground.planes):
+                a, b = before.get(t), self.ground.planes.get(t)
+                if a is None or b is None or not np.array_equal(a, b):
+                    changed_tiles.add(t[0] * _TK + t[1])
+        self._update_state(changed_tiles)
+        origin, n, K = self._window(robot_xy)
+        return origin, self.world.crop(int(K[1]), int(K[0]), n)
+
+    def _ensure_box(self, R: np.ndarray, C: np.ndarray, force: bool = False) -> None:
+        """Grow (or re-centre) the world box so it holds the cells (R, C), all voxels and all ground tiles."""
+        if not force and (not len(R) or self.world.covers(int(R.min()), int(R.max()), int(C.min()), int(C.max()))):
+            return
+        vs, res, T = self.store.voxel_size_m, self.s.resolution_m, self.s.ground.tile_m
+        ijk = self.store.ijk_
+        rmin, rmax = int(np.floor(ijk[:, 1].min() * vs / res)) - 1, int(np.ceil((ijk[:, 1].max() + 1) * vs / res)) + 1
+        cmin, cmax = int(np.floor(ijk[:, 0].min() * vs / res)) - 1, int(np.ceil((ijk[:, 0].max() + 1) * vs / res)) + 1
+        if len(R):
+            rmin, rmax, cmin, cmax = min(rmin, int(R.min())), max(rmax, int(R.max())), min(cmin, int(C.min())), max(cmax, int(C.max()))
+        if self.ground.planes:
+            t = np.array(list(self.ground.planes), np.int64).reshape(-1, 2)
+            cmin, cmax = min(cmin, int(np.floor(t[:, 0].min() * T / res)) - 1), max(cmax, int(np.ceil((t[:, 0].max() + 1) * T / res)) + 1)
+            rmin, rmax = min(rmin, int(np.floor(t[:, 1].min() * T / res)) - 1), max(rmax, int(np.ceil((t[:, 1].max() + 1) * T / res)) + 1)
+        self.world.realloc(rmin, rmax, cmin, cmax)
+        self._gz_version = -1
+
+    def _refresh_ground_z(self) -> None:
+        if self._gz_version == self.ground.version:
+            return
+        H, W = self.world.shape
+        R = self.world.r0 + np.arange(H)
+        C = self.world.c0 + np.arange(W)
+        self.world.a["ground_z"][:] = self._ground_at(R[:, None], C[None, :])
+        self._gz_version = self.ground.version
+
+    def _column_voxels(self, cols: np.ndarray, unique: bool = False) -> np.ndarray:
+        """Indices (key order) of the stored voxels of the unique (i, j) columns ``cols``."""
+        if not len(cols):
+            return np.zeros(0, np.int64)
+        ck = ((cols[:, 0].astype(np.int64) + _OFF) << 21) | (cols[:, 1].astype(np.int64) + _OFF)
+        ck = np.sort(ck) if unique else np.unique(ck)
+        lo = ck << 21
+        keys = self.store.keys
+        a, b = np.searchsorted(keys, lo, "left"), np.searchsorted(keys, lo | ((1 << 21) - 1), "right")
+        cnt = b - a
+        tot = int(cnt.sum())
+        if not tot:
+            return np.zeros(0, np.int64)
+        starts = np.repeat(a - np.r_[0, np.cumsum(cnt)[:-1]], cnt)
+        return starts + np.arange(tot)
+
+    def _voxel_cols_of_cells(self, R: np.ndarray, C: np.ndarray) -> np.ndarray:
+        """(M, 2) voxel columns (i, j) whose xy squares may put a pair in the cells (R, C) (a superset)."""
+        vs, res = self.store.voxel_size_m, self.s.resolution_m
+        sub = max(1, int(round(vs / res)))
+        r, eps = res / vs, 0.25 / sub
+
+        def rng(X):
+            a = np.ceil(X * r - 1 + eps).astype(np.int64)
+            b = np.floor((X + 1) * r - eps).astype(np.int64)
+            return a, np.maximum(b, a)
+        ia, ib = rng(C)
+        ja, jb = rng(R)
+        L = int(max((ib - ia).max(), (jb - ja).max())) + 1
+        d = np.arange(L)
+        ii = ia[:, None, None] + d[None, :, None]
+        jj = ja[:, None, None] + d[None, None, :]
+        ok = (ii <= ib[:, None, None]) & (jj <= jb[:, None, None])
+        ii, jj = np.broadcast_arrays(ii, jj)
+        return np.stack([ii[ok], jj[ok]], axis=1)
+
+    def _tile_cells(self, tkeys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World cells (R, C) whose centres lie in the tiles ``tkeys``."""
+        if not len(tkeys):
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        res, T = self.s.resolution_m, self.s.ground.tile_m
+        tx = np.floor_divide(tkeys + (_TK // 2), _TK)
+        ty = tkeys - tx * _TK
+        m = int(np.ceil(T / res)) + 3
+        d = np.arange(m)
+        C = (np.floor(tx * T / res).astype(np.int64) - 1)[:, None, None] + d[None, :, None]
+        R = (np.floor(ty * T / res).astype(np.int64) - 1)[:, None, None] + d[None, None, :]
+        C, R = np.broadcast_arrays(C, R)
+        C, R = C.ravel(), R.ravel()
+        keep = np.isin(self._tile_keys(R, C), tkeys)
+        return R[keep], C[keep]
+
+    def _pairs_of_cells(self, R: np.ndarray, C: np.ndarray):
+        """(v, R, C, flat) of the pairs of the kept voxels (hits ≥ min_hits, key order) that fall in
+        the cells (R, C) (inside the world box; duplicates allowed), and the sorted unique flat
+        indices of those cells."""
+        world = self.world
+        want = np.zeros(world.a["known"].size, bool)
+        fw = world.flat_index(R, C)
+        want[fw[fw >= 0]] = True
+        cells = np.flatnonzero(want)
+        H, W = world.shape
+        one = abs(self.store.voxel_size_m - self.s.resolution_m) < 1e-12  # one voxel column per cell and back
+        idx = self._column_voxels(self._voxel_cols_of_cells(world.r0 + cells // W, world.c0 + cells % W), unique=one)
+        idx = idx[self.store.hits[idx] >= self.s.min_hits]
+        v, PR, PC = self._pairs(idx)
+        f = world.flat_index(PR, PC)
+        sel = (f >= 0) & want[np.maximum(f, 0)]
+        return v[sel], PR[sel], PC[sel], f[sel], cells
+
+    def _band_lookup(self, R: np.ndarray, C: np.ndarray, floor: float) -> np.ndarray:
+        """Cached ground band of the tile of each cell (R, C) (``floor`` for tiles without one)."""
+        res = self.s.resolution_m
+        tx, ty = self.ground.tile_of((C + 0.5) * res, (R + 0.5) * res)
+        if not len(tx):
+            return np.zeros(0)
+        x0, y0 = int(tx.min()), int(ty.min())
+        lut = np.full((int(tx.max()) - x0 + 1, int(ty.max()) - y0 + 1), floor)
+        for t, b in self._band.items():
+            i, j = (t + _TK // 2) // _TK - x0, t - ((t + _TK // 2) // _TK) * _TK - y0
+            if 0 <= i < lut.shape[0] and 0 <= j < lut.shape[1]:
+                lut[i, j] = b
+        return lut[tx - x0, ty - y0]
+
+    def _update_state(self, changed_tiles: set[int]) -> None:
+        st, world = self.store, self.world
+        if self._rebuild:
+            self._ensure_box(np.zeros(0, np.int64), np.zeros(0, np.int64), force=True)
+            for k, a in empty_layers(*world.shape, self.s.unknown_kg_m2).items():
+                if k != "ground_z":
+                    world.a[k][:] = a
+            self._refresh_ground_z()
+            v, R, C = self._pairs(np.flatnonzero(st.hits >= self.s.min_hits))
+            f = world.flat_index(R, C)
+            h = self._height(v, world.a["ground_z"].reshape(-1)[f])
+            tkey = self._tile_keys(R, C)
+            uk, band, inv = tile_bands(h, tkey, st.voxel_size_m, self.s)
+            self._band = dict(zip(uk.tolist(), band.tolist(), strict=True))
+            cells, ci = np.unique(f, return_inverse=True)
+            out = self._reduce(ci, len(cells), v, h, band[inv])
+            for k, a in out.items():
+                world.a[k].reshape(-1)[cells] = a
+            self._rebuild = False
+            self._dirty_cols, self._member_cols = [], []
+            self.cells_recomputed = int(world.a["known"].size)
+            return
+        vs, res = st.voxel_size_m, self.s.resolution_m
+        dcols = np.concatenate(self._dirty_cols) if self._dirty_cols else np.zeros((0, 2), np.int64)
+        mcols = np.concatenate(self._member_cols) if self._member_cols else np.zeros((0, 2), np.int64)
+        self._dirty_cols, self._member_cols = [], []
+        if not len(dcols) and not changed_tiles:
+            self.cells_recomputed = 0
+            return
+        # cells of the touched columns (whether their voxels are still there or not)
         sub = max(1, int(round(vs / res)))
         offs = (np.arange(sub) + 0.5) * (vs / sub)
         ox, oy = np.meshgrid(offs, offs, indexing="xy")
-        col = np.floor(((ijk[:, 0] * vs)[:, None] + ox.ravel()[None, :] - origin[0]) / res).astype(np.int64).ravel()
-        row = np.floor(((ijk[:, 1] * vs)[:, None] + oy.ravel()[None, :] - origin[1]) / res).astype(np.int64).ravel()
-        rep = np.repeat(np.arange(len(ijk)), sub * sub)
-        inside = (col >= 0) & (col < n) & (row >= 0) & (row < n)
-        cell, v = (row * n + col)[inside], rep[inside]
-        # height above the ground plane of the cell's tile
-        ground = self._ground_layer(origin, n)
-        h = (ijk[v, 2] + 0.5) * vs - ground.reshape(-1)[cell]
-        cx, cy = origin[0] + (cell % n + 0.5) * res, origin[1] + (cell // n + 0.5) * res
-        tol = ground_band(h, self.ground.tile_of(cx, cy), vs, s)
-        is_ground = h <= tol
-        is_obst = (~is_ground) & (h - 0.5 * vs < s.robot_height_m)  # any part of the voxel below the robot's top
-        keep = is_ground | is_obst
-        cell, v, h, is_obst = cell[keep], v[keep], h[keep], is_obst[keep]
-        flat = {k: a.reshape(-1) for k, a in layers.items()}
-        flat["known"][cell] = 1.0
-        ob = is_obst
-        density = np.full(n * n, -np.inf, np.float32)
-        np.maximum.at(density, cell[ob], dens[v[ob]])
-        has_ob = np.isfinite(density)
-        known = flat["known"] > 0
-        flat["density_kg_m2"][known] = 0.0
-        flat["density_kg_m2"][has_ob] = density[has_ob]
-        top = np.full(n * n, -np.inf, np.float32)
-        np.maximum.at(top, cell[ob], (h[ob] + 0.5 * vs).astype(np.float32))
-        flat["max_height"][known] = 0.0
-        flat["max_height"][has_ob] = top[has_ob]
-        # semantics of the densest voxel: obstacles where there are some, else the ground voxels
-        gd = np.full(n * n, -np.inf, np.float32)
-        gr = ~ob
-        np.maximum.at(gd, cell[gr], dens[v[gr]])
-        best = np.where(has_ob, density, gd)
-        win = dens[v] >= best[cell]
-        win &= np.where(has_ob[cell], ob, True)
-        flat["p_plants"][cell[win]] = pp[v[win]]
-        flat["class"][cell[win]] = cls[v[win]].astype(np.float32)
-        layers["ground_z"][:] = ground
-        return origin, layers
 
-    def _ground_layer(self, origin: np.ndarray, n: int) -> np.ndarray:
-        key = (float(origin[0]), float(origin[1]), n, self.ground.version)
-        if self._gz_cache is None or self._gz_cache[0] != key:
-            res = self.s.resolution_m
-            cx = origin[0] + (np.arange(n) + 0.5) * res
-            cy = origin[1] + (np.arange(n) + 0.5) * res
-            X, Y = np.meshgrid(cx, cy, indexing="xy")
-            self._gz_cache = (key, self.ground.height(X, Y).astype(np.float32))
-        return self._gz_cache[1]
+        def col_cells(cols):  # (duplicates are fine: cells are de-duplicated below)
+            cols = cols.astype(np.int64)
+            C = np.floor(((cols[:, 0] * vs)[:, None] + ox.ravel()[None, :]) / res).astype(np.int64).ravel()
+            R = np.floor(((cols[:, 1] * vs)[:, None] + oy.ravel()[None, :]) / res).astype(np.int64).ravel()
+            return R, C
+        DR, DC = col_cells(dcols)
+        MR, MC = col_cells(mcols)
+        # tiles whose band may have moved: kept-voxel set changed there, or the ground plane changed
+        band_tiles = np.union1d(np.unique(self._tile_keys(MR, MC)), np.array(sorted(changed_tiles), np.int64))
+        TR, TC = self._tile_cells(band_tiles)
+        self._ensure_box(np.r_[DR, TR], np.r_[DC, TC])
+        self._refresh_ground_z()
+        gz = world.a["ground_z"].reshape(-1)
+        full_tiles = set(changed_tiles)
+        if len(band_tiles) and self.s.ground_tol_m is None:
+            v, PR, PC, f, _ = self._pairs_of_cells(TR, TC)
+            h = self._height(v, gz[f])
+            uk, band, _ = tile_bands(h, self._tile_keys(PR, PC), vs, self.s)
+            new = dict(zip(uk.tolist(), band.tolist(), strict=True))
+            floor = 0.6 * vs + 0.05
+            for t in band_tiles.tolist():
+                b = new.get(t, floor)
+                if self._band.get(t, floor) != b:
+                    full_tiles.add(t)
+                if t in new:
+                    self._band[t] = b
+                else:
+                    self._band.pop(t, None)
+        if full_tiles:
+            FR, FC = self._tile_cells(np.array(sorted(full_tiles), np.int64))
+            DR, DC = np.r_[DR, FR], np.r_[DC, FC]
+        if not len(DR):
+            self.cells_recomputed = 0
+            return
+        v, PR, PC, f, cells = self._pairs_of_cells(DR, DC)
+        h = self._height(v, gz[f])
+        if self.s.ground_tol_m is not None:
+            tol = np.full(h.shape, float(self.s.ground_tol_m))
+        else:
+            tol = self._band_lookup(PR, PC, 0.6 * vs + 0.05)
+        pos = np.zeros(world.a["known"].size, np.int64)
+        pos[cells] = np.arange(len(cells))
+        out = self._reduce(pos[f], len(cells), v, h, tol)
+        for k, a in out.items():
+            world.a[k].reshape(-1)[cells] = a
+        self.cells_recomputed = int(len(cells))
 
 
-def ground_band(h: np.ndarray, tiles: tuple[np.ndarray, np.ndarray], voxel_size_m: float, s: GridSettings) -> np.ndarray:
-    """Height above the ground plane (m) up to which a voxel centre is ground, per voxel.
-
-    Fixed ``s.ground_tol_m`` when set. Otherwise per tile: the ground layer of a map built from
-    drifting poses is a few voxels thick and the plane (fitted on the lowest points) sits near its
-    bottom. The layer's centre is the median height of the voxels within ``±max_ground_tol_m`` of
-    the plane; nothing lies below the ground, so the spread under the centre (95th percentile)
-    mirrored above it gives the band's top: centre + spread, at least 0.6·voxel + 5 cm and at most
-    ``s.max_ground_tol_m``. One percentile per tile (a loop over tiles, not voxels).
-    """
+def tile_bands(h: np.ndarray, tkey: np.ndarray, voxel_size_m: float, s: GridSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(unique tile keys, band per tile, index of each pair's tile) — see :func:`ground_band`."""
+    uk, inv = np.unique(tkey, return_inverse=True)
     floor = 0.6 * voxel_size_m + 0.05
     if s.ground_tol_m is not None:
-        return np.full(h.shape, float(s.ground_tol_m))
+        return uk, np.full(len(uk), float(s.ground_tol_m)), inv
     cap = max(floor, s.max_ground_tol_m)
-    tol = np.full(h.shape, floor)
+    band = np.full(len(uk), floor)
     near = np.isfinite(h) & (np.abs(h) <= cap)
     if not near.any():
-        return tol
-    tx, ty = tiles
-    key = tx * 1_000_003 + ty
-    uk, inv = np.unique(key, return_inverse=True)
-    band = np.full(len(uk), floor)
+        return uk, band, inv
     ki = inv[near]
     order = np.argsort(ki, kind="stable")
     ks, hs = ki[order], h[near][order]
@@ -302,6 +621,22 @@ def ground_band(h: np.ndarray, tiles: tuple[np.ndarray, np.ndarray], voxel_size_
         under = centre - layer[layer < centre]
         spread = float(np.percentile(under, 95)) if len(under) else 0.0
         band[ks[a]] = float(np.clip(centre + spread, floor, cap))
+    return uk, band, inv
+
+
+def ground_band(h: np.ndarray, tiles: tuple[np.ndarray, np.ndarray], voxel_size_m: float, s: GridSettings) -> np.ndarray:
+    """Height above the ground plane (m) up to which a voxel centre is ground, per voxel.
+
+    Fixed ``s.ground_tol_m`` when set. Otherwise per tile: the ground layer of a map built from
+    drifting poses is a few voxels thick and the plane (fitted on the lowest points) sits near its
+    bottom. The layer's centre is the median height of the voxels within ``±max_ground_tol_m`` of
+    the plane; nothing lies below the ground, so the spread under the centre (95th percentile)
+    mirrored above it gives the band's top: centre + spread, at least 0.6·voxel + 5 cm and at most
+    ``s.max_ground_tol_m``. One percentile per tile (a loop over tiles, not voxels). The grid builds
+    pass the pairs of whole tiles, so a tile's band does not depend on where the window cuts it.
+    """
+    tx, ty = tiles
+    _, band, inv = tile_bands(h, np.asarray(tx) * _TK + np.asarray(ty), voxel_size_m, s)
     return band[inv]
 
 

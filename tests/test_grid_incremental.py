@@ -1,0 +1,103 @@
+"""The incremental grid build (world-anchored per-cell state, only touched cells recomputed) gives
+exactly the layers of the full build (the window recomputed from every voxel), for random MapUpdate
+sequences with re-observations, new voxels, evictions, whole tiles appearing and vanishing, ground
+refits, hits crossing ``min_hits``, ``full`` updates and a moving robot."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.frames import MapUpdate
+from services.grid_publisher.grid import LAYERS, GridBuilder, GridSettings
+from services.grid_publisher.ground import GroundSettings
+
+CLASSES = ["Grass", "Vegetation", "Track", "Building", "Pedestrian", "Obstacle", "Other"]
+
+
+def _update(rng, ijk, seq, vs, evicted=None, full=False, hits_max=1) -> MapUpdate:
+    ijk = np.asarray(ijk, np.int32).reshape(-1, 3)
+    m = len(ijk)
+    dens = rng.choice(np.array([0.0, 20.0, 20.0, 2400.0, 700.0], np.float32), m)  # ties on purpose
+    return MapUpdate(robot="r1", seq=seq, stamp_ns=seq, frame_id="world", voxel_size_m=vs, ijk=ijk,
+                     hits=rng.integers(1, hits_max + 1, m).astype(np.uint32), density_max_kg_m2=dens,
+                     density_mean_kg_m2=dens, p_plants=rng.choice(np.array([0.1, 0.5, 0.9], np.float32), m),
+                     class_id=rng.integers(0, len(CLASSES), m).astype(np.uint8), last_seen_ns=np.zeros(m, np.int64),
+                     evicted_ijk=np.zeros((0, 3), np.int32) if evicted is None else np.asarray(evicted, np.int32).reshape(-1, 3),
+                     class_names=CLASSES, full=full)
+
+
+def _field(rng, x0, x1, y0, y1, vs):
+    """Ground voxels of a sloped, bumpy field 1–2 voxels thick, plus obstacle columns on it."""
+    i, j = np.meshgrid(np.arange(int(x0 / vs), int(x1 / vs)), np.arange(int(y0 / vs), int(y1 / vs)), indexing="ij")
+    i, j = i.ravel(), j.ravel()
+    x, y = (i + 0.5) * vs, (j + 0.5) * vs
+    z = 0.08 * x - 0.05 * y + 0.1 * np.sin(x / 2.0) + rng.normal(scale=0.04, size=x.shape)
+    k = np.floor(z / vs).astype(np.int64)
+    g = np.stack([i, j, k], axis=1)
+    thick = g[rng.random(len(g)) < 0.4] + [0, 0, 1]
+    cols = g[rng.choice(len(g), max(1, len(g) // 40), replace=False)]
+    obst = np.concatenate([cols + [0, 0, h] for h in range(2, int(1.6 / vs))])
+    obst = obst[rng.random(len(obst)) < 0.7]
+    return np.concatenate([g, thick, obst])
+
+
+def _assert_same(b: GridBuilder, robot) -> None:
+    o_inc, inc = b.build(robot)
+    o_full, full = b.full_layers(robot)
+    np.testing.assert_array_equal(o_inc, o_full)
+    for k in LAYERS:
+        np.testing.assert_array_equal(inc[k], full[k], err_msg=f"layer {k}")
+
+
+@pytest.mark.parametrize(("vs", "res", "min_hits", "tol"), [(0.1, 0.1, 1, None), (0.2, 0.1, 1, None),
+                                                            (0.1, 0.1, 2, None), (0.1, 0.1, 1, 0.15)])
+def test_incremental_layers_equal_the_full_build_for_random_update_sequences(vs, res, min_hits, tol):
+    rng = np.random.default_rng(int(vs * 100) + min_hits)
+    s = GridSettings(size_m=8.0, resolution_m=res, robot_height_m=1.0, unknown_kg_m2=250.0, ground_tol_m=tol,
+                     min_hits=min_hits, ground_refit_s=0.0,
+                     ground=GroundSettings(tile_m=2.0, min_columns=15, refit_change=0.02))
+    b = GridBuilder(s)
+    world = _field(rng, -6, 6, -6, 6, vs)
+    hm = 3 if min_hits > 1 else 1
+    b.apply(_update(rng, world, 0, vs, hits_max=hm))
+    robot = np.array([0.0, 0.0])
+    _assert_same(b, robot)
+    seq = 1
+    for step in range(25):
+        have = b.store.ijk().astype(np.int64)
+        kind = step % 5
+        re = have[rng.random(len(have)) < 0.05]                      # re-observed (new attributes, hits)
+        new = _field(rng, *(rng.uniform(-8, 6, 2).repeat(2) + [0, 3, 0, 3]), vs)  # a new patch, maybe a new tile
+        new = new[rng.random(len(new)) < 0.5]
+        ev = have[rng.random(len(have)) < (0.02 if kind else 0.3)]   # now and then a big eviction
+        if kind == 3:  # a whole region vanishes: its tiles lose their planes
+            x = (have[:, 0] + 0.5) * vs
+            ev = np.concatenate([ev, have[x > 3.0]])
+        ev = np.concatenate([ev, [[999, 999, 0]]])                   # evicting an unknown voxel is harmless
+        for part in np.array_split(np.concatenate([re, new]), 1 + step % 3):  # several updates per build
+            b.apply(_update(rng, part, seq, vs, hits_max=hm))
+            seq += 1
+        b.apply(_update(rng, np.zeros((0, 3)), seq, vs, evicted=ev))
+        seq += 1
+        robot = robot + rng.uniform(-1.2, 1.2, 2)
+        _assert_same(b, robot)
+        assert b.cells_recomputed > 0
+        if step == 17:  # a full update replaces the map
+            b.apply(_update(rng, _field(rng, -4, 4, -4, 4, vs), seq, vs, full=True, hits_max=hm))
+            seq += 1
+            _assert_same(b, robot)
+    assert b.ground.fits > 10  # planes were refitted along the way
+
+
+def test_a_build_without_changes_recomputes_nothing_and_a_small_update_only_its_cells():
+    rng = np.random.default_rng(5)
+    b = GridBuilder(GridSettings(size_m=8.0, ground_refit_s=1e9, ground=GroundSettings(tile_m=2.0, min_columns=15)))
+    b.apply(_update(rng, _field(rng, -5, 5, -5, 5, 0.1), 0, 0.1))
+    b.build(np.zeros(2))
+    b.build(np.array([0.3, 0.2]))
+    assert b.cells_recomputed == 0
+    have = b.store.ijk()
+    obst = have[have[:, 2] > 8][:5]  # re-observed obstacle voxels: same set of voxels, bands unchanged
+    b.apply(_update(rng, obst, 1, 0.1))
+    _assert_same(b, np.array([0.3, 0.2]))
+    assert 0 < b.cells_recomputed <= 5
