@@ -3,8 +3,11 @@
 A synthetic sloped, bumpy field (44 m × 44 m of 0.1 m ground voxels, a thick ground layer as from
 drifting poses) with obstacle columns; each step applies one MapUpdate of ``--update`` changed
 voxels around the robot (which dirties nearby ground tiles) and rebuilds the grid as the robot
-moves 0.15 m. JSON keys: ``hz`` (median wall-clock build), ``hz_cpu``, ``build_ms_p50/p95``,
-``apply_ms_p50``, ``voxels``, ``cells``.
+moves 0.15 m. The builder is incremental (only the touched cells are recomputed, the window is a
+crop); after each build the same window is also recomputed from every voxel (the full build, the
+reference) and compared. JSON keys: ``hz`` (median wall-clock build), ``hz_cpu``, ``build_ms_p50/p95``
+(incremental), ``full_build_ms_p50/p95``, ``cells_recomputed_p50``, ``identical`` (incremental ==
+full on every step), ``apply_ms_p50``, ``voxels``, ``cells``.
 """
 from __future__ import annotations
 
@@ -49,7 +52,7 @@ def main(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     b.build(np.zeros(2))
     first_ms = (time.perf_counter() - t0) * 1e3
-    build, cpu, apply_ms = [], [], []
+    build, cpu, apply_ms, full, recomputed, identical = [], [], [], [], [], True
     allv = np.concatenate([ground, thick, obst])
     for s in range(args.steps):
         robot = np.array([0.15 * s, 0.0])
@@ -62,14 +65,23 @@ def main(args: argparse.Namespace) -> int:
         _, layers = b.build(robot)
         build.append((time.perf_counter() - t0) * 1e3)
         cpu.append((time.process_time() - c0) * 1e3)
+        recomputed.append(b.cells_recomputed)
+        t0 = time.perf_counter()
+        _, ref = b.full_layers(robot)
+        full.append((time.perf_counter() - t0) * 1e3)
+        identical &= all(np.array_equal(layers[k], ref[k], equal_nan=True) for k in ref)
     build, cpu = np.array(build), np.array(cpu)
     result = {"hz": round(1e3 / float(np.median(build)), 2), "hz_cpu": round(1e3 / float(np.median(cpu)), 2),
               "build_ms_p50": round(float(np.median(build)), 2), "build_ms_p95": round(float(np.percentile(build, 95)), 2),
+              "full_build_ms_p50": round(float(np.median(full)), 2), "full_build_ms_p95": round(float(np.percentile(full, 95)), 2),
+              "cells_recomputed_p50": int(np.median(recomputed)), "identical": bool(identical),
               "first_build_ms": round(first_ms, 1), "apply_ms_p50": round(float(np.median(apply_ms)), 2),
               "voxels": len(b.store), "cells": list(layers["density_kg_m2"].shape), "update_voxels": args.update,
               "ground_fits": b.ground.fits, "load_avg_1min": round(os.getloadavg()[0], 2)}
     print(f"grid: {result['cells'][0]}x{result['cells'][1]} from {result['voxels']} voxels: {result['hz']} Hz "
           f"(p50 {result['build_ms_p50']} ms, p95 {result['build_ms_p95']} ms; {result['hz_cpu']} Hz of CPU time), "
-          f"apply {result['apply_ms_p50']} ms per {args.update}-voxel update, load {result['load_avg_1min']}")
+          f"apply {result['apply_ms_p50']} ms per {args.update}-voxel update, load {result['load_avg_1min']}; "
+          f"incremental ({result['cells_recomputed_p50']} cells recomputed) vs full build p50 {result['build_ms_p50']} vs "
+          f"{result['full_build_ms_p50']} ms, identical: {result['identical']}")
     write_json(args.json, result)
     return 0

@@ -23,7 +23,7 @@ import numpy as np
 
 from common.codec import FrameError
 from common.frames import MapUpdate
-from services.grid_publisher.ground import GroundModel, GroundSettings, lowest_per_column
+from services.grid_publisher.ground import GroundModel, GroundSettings
 
 _OFF = 1 << 20
 _LIM = 1 << 20
@@ -255,7 +255,7 @@ class GridBuilder:
             return
         self._last_refit = now
         if self._all_dirty:
-            low = ijk[lowest_per_column(ijk)]
+            low = ijk[_lowest_of_sorted(ijk)]
             self.ground.refit((low + 0.5) * vs, None)
         elif self._dirty:
             self._refit_tiles(ijk, set(self._dirty))
@@ -266,9 +266,15 @@ class GridBuilder:
         vs = self.store.voxel_size_m
         tx, ty = self.ground.tile_of((ijk[:, 0] + 0.5) * vs, (ijk[:, 1] + 0.5) * vs)
         dirty = np.array(sorted(tiles), np.int64).reshape(-1, 2)
-        m = np.isin(tx * 1_000_003 + ty, dirty[:, 0] * 1_000_003 + dirty[:, 1])
+        x0, y0 = dirty.min(axis=0)
+        lut = np.zeros(tuple(dirty.max(axis=0) - dirty.min(axis=0) + 1), bool)
+        lut[dirty[:, 0] - x0, dirty[:, 1] - y0] = True
+        ix, iy = tx - x0, ty - y0
+        ok = (ix >= 0) & (ix < lut.shape[0]) & (iy >= 0) & (iy < lut.shape[1])
+        m = np.zeros(len(ijk), bool)
+        m[ok] = lut[ix[ok], iy[ok]]
         sub = ijk[m]
-        low = sub[lowest_per_column(sub)]
+        low = sub[_lowest_of_sorted(sub)]
         self.ground.refit((low + 0.5) * vs, tiles)
 
     def origin_for(self, robot_xy: np.ndarray) -> tuple[np.ndarray, int]:
@@ -422,8 +428,18 @@ class GridBuilder:
         self.world.realloc(rmin, rmax, cmin, cmax)
         self._gz_version = -1
 
-    def _refresh_ground_z(self) -> None:
+    def _refresh_ground_z(self, changed_tiles: set[int] | None = None) -> None:
+        """ground_z of the world box: every cell after a re-allocation, else the cells of the tiles
+        whose plane changed."""
         if self._gz_version == self.ground.version:
+            return
+        if self._gz_version >= 0 and changed_tiles is not None:
+            if changed_tiles:
+                R, C = self._tile_cells(np.array(sorted(changed_tiles), np.int64))
+                f = self.world.flat_index(R, C)
+                ok = f >= 0
+                self.world.a["ground_z"].reshape(-1)[f[ok]] = self._ground_at(R[ok], C[ok])
+            self._gz_version = self.ground.version
             return
         H, W = self.world.shape
         R = self.world.r0 + np.arange(H)
@@ -560,7 +576,7 @@ class GridBuilder:
         band_tiles = np.union1d(np.unique(self._tile_keys(MR, MC)), np.array(sorted(changed_tiles), np.int64))
         TR, TC = self._tile_cells(band_tiles)
         self._ensure_box(np.r_[DR, TR], np.r_[DC, TC])
-        self._refresh_ground_z()
+        self._refresh_ground_z(changed_tiles)
         gz = world.a["ground_z"].reshape(-1)
         full_tiles = set(changed_tiles)
         if len(band_tiles) and self.s.ground_tol_m is None:
@@ -595,6 +611,16 @@ class GridBuilder:
         for k, a in out.items():
             world.a[k].reshape(-1)[cells] = a
         self.cells_recomputed = int(len(cells))
+
+
+def _lowest_of_sorted(ijk: np.ndarray) -> np.ndarray:
+    """Index of the lowest voxel of every (i, j) column of voxels in key order (i, j, k ascending):
+    the first of each column's run — what ``ground.lowest_per_column`` gives, without its sort."""
+    if not len(ijk):
+        return np.zeros(0, np.int64)
+    first = np.ones(len(ijk), bool)
+    first[1:] = (ijk[1:, 0] != ijk[:-1, 0]) | (ijk[1:, 1] != ijk[:-1, 1])
+    return np.flatnonzero(first)
 
 
 def tile_bands(h: np.ndarray, tkey: np.ndarray, voxel_size_m: float, s: GridSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
