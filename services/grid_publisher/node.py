@@ -3,8 +3,13 @@ queryable.
 
 Inputs: ``map_update`` (lossless FIFO; each MapUpdate is applied to the local voxel copy),
 ``odom_pose`` (latest; the grid is centred on it — without one, on the last MapUpdate's
-``T_world_lidar``). Every tick (``tick_hz``, default 5) the grid is rebuilt when the map or the
-pose changed and published; an unchanged grid is republished once per ``idle_republish_s``.
+``T_world_lidar``). Publishing is event-driven: once a MapUpdate is applied and no other one is
+waiting in the input queue, the grid is built (incrementally, ``grid.py``) and published at once,
+so every map update queued meanwhile is coalesced into that one build; at most ``max_hz`` grids a
+second (default 10; a late grid may come early by half a period). A map update the rate limit
+held back, and a pose-only change (the robot moved, no map update for 1/max_hz), are published by
+the timer (``tick_hz``, default 5·max_hz); an unchanged grid is republished once per
+``idle_republish_s``. A grid carries the origin (latency attachment) of the newest input it reflects.
 
 Queryable ``tta/<robot>/grid?x0=…;y0=…;x1=…;y1=…;layers=a,b;compress=zstd`` answers any window in
 world metres (default: the whole latest grid) and any layers (default: all) as a ``tta.Grid/1``
@@ -13,7 +18,7 @@ frame on the same cell lattice; cells outside the latest grid get the layer's fi
 is the zstd-compressed msgpack frame (it starts with the zstd magic ``28 b5 2f fd``; msgpack frames
 never do) — :func:`decode_grid_reply` handles both.
 
-Options (``--opt`` or ``[services.grid_publisher]``): ``tick_hz``, ``size_m`` (40), ``resolution_m``
+Options (``--opt`` or ``[services.grid_publisher]``): ``max_hz`` (10), ``tick_hz``, ``size_m`` (40), ``resolution_m``
 (0.1), ``unknown_kg_m2`` (default the robot mass), ``robot_height_m`` (default the profile height),
 ``tile_m`` (5), ``ground_tol_m``, ``min_hits``, ``max_window_cells`` (4 000 000), ``idle_republish_s``.
 """
@@ -25,7 +30,7 @@ import time
 import numpy as np
 import zstandard
 
-from common.codec import decode, encode
+from common.codec import FrameError, decode, encode
 from common.config import TtaConfig
 from common.frames import Grid, MapUpdate, Pose
 from common.geometry import yaw_of
@@ -71,7 +76,10 @@ class GridPublisher(Service):
         super().__init__(cfg, options)
         o = self.options
         prof = cfg.robot_profile
-        self.tick_hz = float(o.get("tick_hz", 5.0))
+        self.max_hz = float(o.get("max_hz", 10.0))
+        if not self.max_hz > 0:
+            raise ValueError(f"grid_publisher max_hz={self.max_hz}: expected a rate > 0 (grids per second)")
+        self.tick_hz = float(o.get("tick_hz", 5.0 * self.max_hz))
         self.unknown = float(o.get("unknown_kg_m2", prof.mass_kg))
         self.max_window_cells = int(o.get("max_window_cells", 4_000_000))
         self.idle_republish_s = float(o.get("idle_republish_s", 1.0))
@@ -86,7 +94,15 @@ class GridPublisher(Service):
         self.queryables = {"grid": "grid"}
         self.pose_xy_yaw: np.ndarray | None = None
         self.stamp_ns = 0
-        self.changed = False
+        self.changed = False          # map or pose changed since the last build
+        self.map_pending = False      # a map update applied but not yet in a published grid
+        self.last_map_s = -1e18       # monotonic time of the last map update applied
+        self._tat = -1e18             # rate limit (GCRA): theoretical time of the next grid
+        self._map_seen = 0            # map updates that reached on_frame
+        self._map_refused = 0         # ... of which on_frame rejected (FrameError)
+        self.coalesced = 0            # map updates folded into a build with a newer one
+        self._folded = 0
+        self.deferred = 0             # builds the rate limit held back (then done by the timer)
         self.latest: Grid | None = None
         self.latest_bytes: bytes | None = None
         self.last_pub = 0.0
@@ -95,14 +111,44 @@ class GridPublisher(Service):
         self.build_ms_last = 0.0
         self.queries = 0
 
+    def _map_updates_waiting(self) -> int:
+        """Map updates in the input queue behind the one being handled, from the runtime's counters:
+        received − queue-dropped − taken out (handled here + refused by the decoder). Outside the
+        runtime (no counters) 0. A frame being enqueued right now may count early: the grid then
+        waits for it, or for the timer."""
+        ic = self.counters.per_input.get("map_update")
+        if ic is None:
+            return 0
+        refused_by_decoder = ic.rejected - self._map_refused
+        return max(0, ic.received - ic.queue_dropped - self._map_seen - refused_by_decoder)
+
+    def _may_publish(self, now: float) -> bool:
+        """Rate limit: at most max_hz grids a second on average, one may come half a period early."""
+        period = 1.0 / self.max_hz
+        return now >= self._tat - 0.5 * period
+
     def on_frame(self, input_name: str, frame) -> None:
         if input_name == "map_update":
-            self.builder.apply(frame)
+            self._map_seen += 1
+            try:
+                self.builder.apply(frame)
+            except FrameError:
+                self._map_refused += 1
+                raise
             self.changed = True
+            if self.map_pending:
+                self._folded += 1
+            self.map_pending = True
+            self.last_map_s = time.monotonic()
             self.stamp_ns = max(self.stamp_ns, frame.stamp_ns)
             if frame.T_world_lidar is not None and self.pose_xy_yaw is None:
                 T = frame.T_world_lidar
                 self._fallback_pose = np.array([T[0, 3], T[1, 3], yaw_of(T)])
+            if self._map_updates_waiting() == 0:  # the queue is drained: build what we have now
+                if self._may_publish(time.monotonic()):
+                    self._build_and_publish()
+                else:
+                    self.deferred += 1
         else:
             T = frame.T_world_lidar
             new = np.array([T[0, 3], T[1, 3], yaw_of(T)])
@@ -110,32 +156,53 @@ class GridPublisher(Service):
                 self.changed = True
             self.pose_xy_yaw = new
             self.stamp_ns = max(self.stamp_ns, frame.stamp_ns)
+            if (self.latest is None and self.map_pending and self._map_updates_waiting() == 0
+                    and self._may_publish(time.monotonic())):
+                self._build_and_publish()  # the first pose for a map that had nothing to centre on
 
     def _centre(self) -> np.ndarray | None:
         if self.pose_xy_yaw is not None:
             return self.pose_xy_yaw
         return getattr(self, "_fallback_pose", None)
 
-    def on_tick(self) -> None:
+    def _build_and_publish(self) -> bool:
+        """Build the grid from everything applied so far, publish it; False without a pose yet."""
         pose = self._centre()
         if pose is None:
-            return
+            return False
+        t0 = time.perf_counter()
+        origin, layers = self.builder.build(pose[:2])
+        self.build_ms_last = (time.perf_counter() - t0) * 1e3
+        self.builds += 1
+        self.latest = Grid(robot=self.cfg.robot, seq=self.seq, stamp_ns=self.stamp_ns, frame_id="world",
+                           origin_xy=origin, resolution_m=self.builder.s.resolution_m, layers=layers,
+                           robot_xy_yaw=np.asarray(pose, np.float64))
+        self.seq += 1
+        self.latest_bytes = encode(self.latest)
+        self.changed = self.map_pending = False
+        self.coalesced += self._folded
+        self._folded = 0
         now = time.monotonic()
-        if self.changed or self.latest is None:
-            t0 = time.perf_counter()
-            origin, layers = self.builder.build(pose[:2])
-            self.build_ms_last = (time.perf_counter() - t0) * 1e3
-            self.builds += 1
-            self.latest = Grid(robot=self.cfg.robot, seq=self.seq, stamp_ns=self.stamp_ns, frame_id="world",
-                               origin_xy=origin, resolution_m=self.builder.s.resolution_m, layers=layers,
-                               robot_xy_yaw=np.asarray(pose, np.float64))
-            self.seq += 1
-            self.latest_bytes = encode(self.latest)
-            self.changed = False
-        elif now - self.last_pub < self.idle_republish_s:
-            return
         self.publish("grid", self.latest_bytes)
         self.last_pub = now
+        self._tat = max(self._tat, now) + 1.0 / self.max_hz
+        return True
+
+    def on_tick(self) -> None:
+        if self._centre() is None:
+            return
+        now = time.monotonic()
+        if self.latest is None or self.map_pending or self.changed:
+            # held back by the rate limit, or a pose-only change with no map update coming
+            pose_only = not self.map_pending and self.latest is not None
+            if pose_only and now - self.last_map_s < 1.0 / self.max_hz:
+                return  # a map update is probably on its way: it will carry the new pose
+            if self._may_publish(now):
+                self._build_and_publish()
+            return
+        if now - self.last_pub >= self.idle_republish_s:
+            self.publish("grid", self.latest_bytes)
+            self.last_pub = now
 
     def on_query(self, name: str, params: dict[str, str], payload: bytes | None) -> bytes | Grid:
         self.queries += 1
@@ -173,6 +240,8 @@ class GridPublisher(Service):
 
     def status_extra(self) -> dict:
         return {"voxels": len(self.builder.store), "builds": self.builds, "build_ms_last": round(self.build_ms_last, 2),
+                "cells_recomputed_last": self.builder.cells_recomputed, "map_updates_coalesced": self.coalesced,
+                "builds_deferred": self.deferred, "max_hz": self.max_hz,
                 "grid_seq": self.seq - 1, "queries": self.queries, "ground_fits": self.builder.ground.fits,
                 "layers": list(LAYERS)}
 

@@ -1,0 +1,84 @@
+"""Event-driven grid publishing, through the real run loop's inbox and handler (no Zenoh): map updates
+queued together give one grid once the queue is drained, a grid follows a lone map update at once,
+the max_hz rate limit holds one back for the timer, and a pose-only change waits for the timer."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from test_grid_core import sloped_ground, update
+
+from common.codec import decode, encode
+from common.config import TtaConfig
+from common.frames import Grid, Pose
+from common.geometry import make_T, rot_z
+from common.service import InputCounters, Runner
+from services.grid_publisher.node import GridPublisher
+
+
+class _Pub:
+    def __init__(self):
+        self.sent: list[tuple[bytes, object]] = []
+
+    def put(self, payload, attachment=None):
+        self.sent.append((payload, attachment))
+
+
+def _runner(**opts) -> tuple[GridPublisher, Runner, _Pub]:
+    svc = GridPublisher(TtaConfig(), {"size_m": 8.0, **opts})
+    r = Runner(svc, session=None)
+    for name in svc.inputs:  # what Runner.start does, without a session
+        svc.counters.per_input[name] = InputCounters()
+    pub = _Pub()
+    svc._publishers = {"grid": pub}
+    return svc, r, pub
+
+
+def _drain(r: Runner) -> None:
+    while (item := r.inbox.pop(0.0)) is not None:
+        r.handle(*item)
+
+
+def _pose(x, seq):
+    return Pose(robot="r1", seq=seq, stamp_ns=seq + 1, frame_id="world", T_world_lidar=make_T(rot_z(0.0), [x, 0.0, 0.0]))
+
+
+def test_map_updates_queued_together_give_one_grid_with_the_newest_origin_and_a_lone_one_a_grid_at_once():
+    svc, r, pub = _runner(max_hz=1e6)  # no rate limit in practice
+    ground, _, _ = sloped_ground(-4, 4, -4, 4)
+    r.inbox.push("odom_pose", encode(_pose(0.0, 0)), 1)
+    for k, part in enumerate(np.array_split(ground, 4)):
+        r.inbox.push("map_update", encode(update(part, 0.0, seq=k)), 100 + k)
+    _drain(r)
+    assert len(pub.sent) == 1 and svc.builds == 1 and svc.coalesced == 3
+    g = decode(pub.sent[0][0], Grid)
+    assert g.layers["known"].sum() > 0.9 * 80 * 80
+    assert pub.sent[0][1] is not None  # the origin attachment of the newest map update
+    r.inbox.push("map_update", encode(update(ground[:10], 2400.0, seq=4)), 200)
+    _drain(r)
+    assert len(pub.sent) == 2 and svc.deferred == 0  # a lone update: published when handled, no timer needed
+
+
+def test_the_rate_limit_holds_a_grid_back_for_the_timer_and_a_pose_only_change_waits_for_it():
+    svc, r, pub = _runner(max_hz=10.0)
+    ground, _, _ = sloped_ground(-4, 4, -4, 4)
+    r.inbox.push("odom_pose", encode(_pose(0.0, 0)), 1)
+    r.inbox.push("map_update", encode(update(ground, 0.0, seq=0)), 100)
+    _drain(r)
+    assert len(pub.sent) == 1
+    r.inbox.push("map_update", encode(update(ground[:10], 2400.0, seq=1)), 101)
+    _drain(r)
+    assert len(pub.sent) == 1 and svc.deferred == 1  # 1 ms after the last grid: too early at 10 Hz
+    svc.on_tick()
+    assert len(pub.sent) == 1
+    time.sleep(0.06)  # half a period early is allowed
+    svc.on_tick()
+    assert len(pub.sent) == 2 and not svc.map_pending
+    r.inbox.push("odom_pose", encode(_pose(0.5, 1)), 2)
+    _drain(r)
+    svc.on_tick()
+    assert len(pub.sent) == 2  # a map update came < 1/max_hz ago: it would carry the new pose
+    time.sleep(0.12)
+    svc.on_tick()
+    assert len(pub.sent) == 3
+    assert decode(pub.sent[-1][0], Grid).robot_xy_yaw[0] == 0.5
