@@ -216,7 +216,8 @@ class GridBuilder:
         self.world = _WorldLayers(self.s.unknown_kg_m2)
         self._rebuild = True                      # next build recomputes every cell
         self._dirty_cols: list[np.ndarray] = []   # (M, 2) voxel columns touched since the last build
-        self._member_cols: list[np.ndarray] = []  # (M, 2) columns whose kept-voxel set changed (bands may move)
+        self._member_cols: list[np.ndarray] = []  # (M, 3) voxels that entered or left the kept set (bands may move)
+        self._act: tuple[int, int, int, int] | None = None  # active tiles (tx0, tx1, ty0, ty1): the window ± 1 tile
         self._band: dict[int, float] = {}         # tile key -> ground band (m)
         self._gz_version = -1
         self.cells_recomputed = 0                 # cells recomputed by the last build (all cells on a rebuild)
@@ -231,7 +232,7 @@ class GridBuilder:
             return
         if not self._rebuild and len(changed):
             self._dirty_cols.append(changed[:, :2])
-            self._member_cols.append(self.store.last_membership_ijk[:, :2])
+            self._member_cols.append(self.store.last_membership_ijk)
         if n_before and not len(self.store):
             self._rebuild = True
         if self._all_dirty or not len(changed):
@@ -393,7 +394,6 @@ class GridBuilder:
         st = self.store
         if not len(st):
             self._rebuild = True
-            self.world = _WorldLayers(self.s.unknown_kg_m2)
             origin, n, _ = self._window(robot_xy)
             return origin, empty_layers(n, n, self.s.unknown_kg_m2)
         before = dict(self.ground.planes)
@@ -407,26 +407,47 @@ class GridBuilder:
                 a, b = before.get(t), self.ground.planes.get(t)
                 if a is None or b is None or not np.array_equal(a, b):
                     changed_tiles.add(t[0] * _TK + t[1])
-        self._update_state(changed_tiles)
         origin, n, K = self._window(robot_xy)
+        self._update_state(changed_tiles, K, n)
         return origin, self.world.crop(int(K[1]), int(K[0]), n)
 
-    def _ensure_box(self, R: np.ndarray, C: np.ndarray, force: bool = False) -> None:
-        """Grow (or re-centre) the world box so it holds the cells (R, C), all voxels and all ground tiles."""
-        if not force and (not len(R) or self.world.covers(int(R.min()), int(R.max()), int(C.min()), int(C.max()))):
-            return
-        vs, res, T = self.store.voxel_size_m, self.s.resolution_m, self.s.ground.tile_m
-        ijk = self.store.ijk_
-        rmin, rmax = int(np.floor(ijk[:, 1].min() * vs / res)) - 1, int(np.ceil((ijk[:, 1].max() + 1) * vs / res)) + 1
-        cmin, cmax = int(np.floor(ijk[:, 0].min() * vs / res)) - 1, int(np.ceil((ijk[:, 0].max() + 1) * vs / res)) + 1
-        if len(R):
-            rmin, rmax, cmin, cmax = min(rmin, int(R.min())), max(rmax, int(R.max())), min(cmin, int(C.min())), max(cmax, int(C.max()))
-        if self.ground.planes:
-            t = np.array(list(self.ground.planes), np.int64).reshape(-1, 2)
-            cmin, cmax = min(cmin, int(np.floor(t[:, 0].min() * T / res)) - 1), max(cmax, int(np.ceil((t[:, 0].max() + 1) * T / res)) + 1)
-            rmin, rmax = min(rmin, int(np.floor(t[:, 1].min() * T / res)) - 1), max(rmax, int(np.ceil((t[:, 1].max() + 1) * T / res)) + 1)
-        self.world.realloc(rmin, rmax, cmin, cmax)
+    def _active_for(self, K: np.ndarray, n: int) -> tuple[int, int, int, int]:
+        """Tile rectangle (tx0, tx1, ty0, ty1) holding every cell of the window at world cell K."""
+        res = self.s.resolution_m
+        tx, ty = self.ground.tile_of((np.array([K[0], K[0] + n - 1]) + 0.5) * res, (np.array([K[1], K[1] + n - 1]) + 0.5) * res)
+        return int(tx[0]), int(tx[1]), int(ty[0]), int(ty[1])
+
+    def _in_active(self, R: np.ndarray, C: np.ndarray) -> np.ndarray:
+        tx0, tx1, ty0, ty1 = self._act
+        res = self.s.resolution_m
+        tx, ty = self.ground.tile_of((C + 0.5) * res, (R + 0.5) * res)
+        return (tx >= tx0) & (tx <= tx1) & (ty >= ty0) & (ty <= ty1)
+
+    def _set_active(self, need: tuple[int, int, int, int], margin: int = 1) -> set[int]:
+        """Make the active tiles cover ``need`` (re-centred with ``margin`` tiles around it when they
+        do not); the world box then covers every cell of the active tiles. Returns the tile keys
+        that became active (their cells must be computed)."""
+        old = self._act
+        if old is not None and need[0] >= old[0] and need[1] <= old[1] and need[2] >= old[2] and need[3] <= old[3]:
+            return set()
+        act = (need[0] - margin, need[1] + margin, need[2] - margin, need[3] + margin)
+        res, T = self.s.resolution_m, self.s.ground.tile_m
+        self.world.realloc(int(np.floor(act[2] * T / res)) - 1, int(np.ceil((act[3] + 1) * T / res)) + 1,
+                           int(np.floor(act[0] * T / res)) - 1, int(np.ceil((act[1] + 1) * T / res)) + 1, margin=0)
         self._gz_version = -1
+        tx, ty = np.meshgrid(np.arange(act[0], act[1] + 1), np.arange(act[2], act[3] + 1), indexing="ij")
+        keys = set((tx.ravel() * _TK + ty.ravel()).tolist())
+        if old is not None:
+            ox, oy = np.meshgrid(np.arange(old[0], old[1] + 1), np.arange(old[2], old[3] + 1), indexing="ij")
+            keys -= set((ox.ravel() * _TK + oy.ravel()).tolist())
+        self._act = act
+        tx0, tx1, ty0, ty1 = act
+        for t in list(self._band):  # bands of tiles no longer active are forgotten
+            x = (t + _TK // 2) // _TK
+            y = t - x * _TK
+            if not (tx0 <= x <= tx1 and ty0 <= y <= ty1):
+                del self._band[t]
+        return keys
 
     def _refresh_ground_z(self, changed_tiles: set[int] | None = None) -> None:
         """ground_z of the world box: every cell after a re-allocation, else the cells of the tiles
@@ -531,86 +552,101 @@ class GridBuilder:
                 lut[i, j] = b
         return lut[tx - x0, ty - y0]
 
-    def _update_state(self, changed_tiles: set[int]) -> None:
+    def _update_state(self, changed_tiles: set[int], K: np.ndarray, n: int) -> None:
         st, world = self.store, self.world
-        if self._rebuild:
-            self._ensure_box(np.zeros(0, np.int64), np.zeros(0, np.int64), force=True)
-            for k, a in empty_layers(*world.shape, self.s.unknown_kg_m2).items():
-                if k != "ground_z":
-                    world.a[k][:] = a
-            self._refresh_ground_z()
-            v, R, C = self._pairs(np.flatnonzero(st.hits >= self.s.min_hits))
-            f = world.flat_index(R, C)
-            h = self._height(v, world.a["ground_z"].reshape(-1)[f])
-            tkey = self._tile_keys(R, C)
-            uk, band, inv = tile_bands(h, tkey, st.voxel_size_m, self.s)
-            self._band = dict(zip(uk.tolist(), band.tolist(), strict=True))
-            cells, ci = np.unique(f, return_inverse=True)
-            out = self._reduce(ci, len(cells), v, h, band[inv])
-            for k, a in out.items():
-                world.a[k].reshape(-1)[cells] = a
-            self._rebuild = False
-            self._dirty_cols, self._member_cols = [], []
-            self.cells_recomputed = int(world.a["known"].size)
-            return
         vs, res = st.voxel_size_m, self.s.resolution_m
+        floor = 0.6 * vs + 0.05
+        adaptive = self.s.ground_tol_m is None
+        if self._rebuild:
+            self._act = None
+            self.world = world = _WorldLayers(self.s.unknown_kg_m2)
+            self._band = {}
+        entering = self._set_active(self._active_for(K, n))
+        tx0, tx1, ty0, ty1 = self._act
+        n_act = (tx1 - tx0 + 1) * (ty1 - ty0 + 1)
+
+        def active_keys(keys):
+            x = (keys + _TK // 2) // _TK
+            y = keys - x * _TK
+            return keys[(x >= tx0) & (x <= tx1) & (y >= ty0) & (y <= ty1)]
+        changed = set(active_keys(np.array(sorted(changed_tiles), np.int64)).tolist())
+        self._refresh_ground_z(changed)
+        gz = world.a["ground_z"].reshape(-1)
         dcols = np.concatenate(self._dirty_cols) if self._dirty_cols else np.zeros((0, 2), np.int64)
-        mcols = np.concatenate(self._member_cols) if self._member_cols else np.zeros((0, 2), np.int64)
+        mijk = np.concatenate(self._member_cols) if self._member_cols else np.zeros((0, 3), np.int64)
         self._dirty_cols, self._member_cols = [], []
-        if not len(dcols) and not changed_tiles:
-            self.cells_recomputed = 0
-            return
-        # cells of the touched columns (whether their voxels are still there or not)
+        self._rebuild = False
+        full = changed | entering  # tiles whose every cell is recomputed
+        # cells of the touched columns (whether their voxels are still there or not), active ones only
         sub = max(1, int(round(vs / res)))
         offs = (np.arange(sub) + 0.5) * (vs / sub)
         ox, oy = np.meshgrid(offs, offs, indexing="xy")
 
-        def col_cells(cols):  # (duplicates are fine: cells are de-duplicated below)
-            cols = cols.astype(np.int64)
-            C = np.floor(((cols[:, 0] * vs)[:, None] + ox.ravel()[None, :]) / res).astype(np.int64).ravel()
-            R = np.floor(((cols[:, 1] * vs)[:, None] + oy.ravel()[None, :]) / res).astype(np.int64).ravel()
+        def cells_of(ij):  # (M, ≥2) voxel indices -> world cells of their sub-samples, per voxel row-major
+            ij = ij.astype(np.int64)
+            C = np.floor(((ij[:, 0] * vs)[:, None] + ox.ravel()[None, :]) / res).astype(np.int64).ravel()
+            R = np.floor(((ij[:, 1] * vs)[:, None] + oy.ravel()[None, :]) / res).astype(np.int64).ravel()
             return R, C
-        DR, DC = col_cells(dcols)
-        MR, MC = col_cells(mcols)
-        # tiles whose band may have moved: kept-voxel set changed there, or the ground plane changed
-        band_tiles = np.union1d(np.unique(self._tile_keys(MR, MC)), np.array(sorted(changed_tiles), np.int64))
-        TR, TC = self._tile_cells(band_tiles)
-        self._ensure_box(np.r_[DR, TR], np.r_[DC, TC])
-        self._refresh_ground_z(changed_tiles)
-        gz = world.a["ground_z"].reshape(-1)
-        full_tiles = set(changed_tiles)
-        if len(band_tiles) and self.s.ground_tol_m is None:
+        DR, DC = cells_of(dcols)
+        keep = self._in_active(DR, DC)
+        DR, DC = DR[keep], DC[keep]
+        extra: list[np.ndarray] = []  # flat indices of further dirty cells (ground band moved past their voxels)
+        if adaptive and len(mijk):
+            # tiles whose band may have moved: a voxel near the ground plane (|h| ≤ cap) came or went
+            MR, MC = cells_of(mijk)
+            f = world.flat_index(MR, MC)
+            ok = (f >= 0) & self._in_active(MR, MC)
+            h = (np.repeat(mijk[:, 2], sub * sub) + 0.5) * vs - gz[np.maximum(f, 0)]
+            cap = max(floor, self.s.max_ground_tol_m)
+            near = ok & np.isfinite(h) & (np.abs(h) <= cap)
+            band_tiles = np.setdiff1d(np.unique(self._tile_keys(MR[near], MC[near])), np.array(sorted(full), np.int64))
+        else:
+            band_tiles = np.zeros(0, np.int64)
+        recompute = np.union1d(band_tiles, np.array(sorted(full), np.int64)) if adaptive else np.zeros(0, np.int64)
+        if len(recompute):
+            TR, TC = self._tile_cells(recompute)
             v, PR, PC, f, _ = self._pairs_of_cells(TR, TC)
             h = self._height(v, gz[f])
-            uk, band, _ = tile_bands(h, self._tile_keys(PR, PC), vs, self.s)
+            tk = self._tile_keys(PR, PC)
+            uk, band, inv = tile_bands(h, tk, vs, self.s)
             new = dict(zip(uk.tolist(), band.tolist(), strict=True))
-            floor = 0.6 * vs + 0.05
-            for t in band_tiles.tolist():
-                b = new.get(t, floor)
-                if self._band.get(t, floor) != b:
-                    full_tiles.add(t)
+            moved = []
+            for t in recompute.tolist():
+                b, old = new.get(t, floor), self._band.get(t, floor)
+                if t not in full and b != old:
+                    moved.append((t, min(b, old), max(b, old)))
                 if t in new:
                     self._band[t] = b
                 else:
                     self._band.pop(t, None)
-        if full_tiles:
-            FR, FC = self._tile_cells(np.array(sorted(full_tiles), np.int64))
+            if moved:  # a pair changes side (ground / not ground) iff lo < h <= hi
+                mk = np.array([m[0] for m in moved], np.int64)
+                lo = np.array([m[1] for m in moved])
+                hi = np.array([m[2] for m in moved])
+                order = np.argsort(mk)
+                mk, lo, hi = mk[order], lo[order], hi[order]
+                j = np.minimum(np.searchsorted(mk, tk), len(mk) - 1)
+                hit = (mk[j] == tk) & (h > lo[j]) & (h <= hi[j])
+                extra.append(f[hit])
+        if full:
+            FR, FC = self._tile_cells(np.array(sorted(full), np.int64))
             DR, DC = np.r_[DR, FR], np.r_[DC, FC]
+        if extra:
+            e = np.concatenate(extra)
+            H, W = world.shape
+            DR, DC = np.r_[DR, world.r0 + e // W], np.r_[DC, world.c0 + e % W]
         if not len(DR):
             self.cells_recomputed = 0
             return
         v, PR, PC, f, cells = self._pairs_of_cells(DR, DC)
         h = self._height(v, gz[f])
-        if self.s.ground_tol_m is not None:
-            tol = np.full(h.shape, float(self.s.ground_tol_m))
-        else:
-            tol = self._band_lookup(PR, PC, 0.6 * vs + 0.05)
+        tol = self._band_lookup(PR, PC, floor) if adaptive else np.full(h.shape, float(self.s.ground_tol_m))
         pos = np.zeros(world.a["known"].size, np.int64)
         pos[cells] = np.arange(len(cells))
         out = self._reduce(pos[f], len(cells), v, h, tol)
         for k, a in out.items():
             world.a[k].reshape(-1)[cells] = a
-        self.cells_recomputed = int(len(cells))
+        self.cells_recomputed = int(len(cells)) if len(full) < n_act else int(world.a["known"].size)
 
 
 def _lowest_of_sorted(ijk: np.ndarray) -> np.ndarray:
