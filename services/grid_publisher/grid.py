@@ -50,6 +50,7 @@ class VoxelStore:
         self.voxel_size_m: float | None = None
         self.class_names: list[str] = []
         self.last_membership_ijk = np.zeros((0, 3), np.int64)
+        self.last_membership_sign = np.zeros(0, np.int8)
         self.clear()
 
     def clear(self) -> None:
@@ -69,8 +70,9 @@ class VoxelStore:
 
     def apply(self, up: MapUpdate, min_hits: int = 1) -> np.ndarray | None:
         """Apply one update; returns the (M, 3) ijk of changed/evicted voxels (None = everything
-        changed). ``last_membership_ijk`` is then the (M, 3) ijk of the voxels that entered or left
-        the set of voxels with at least ``min_hits`` hits (inserted, evicted, hits crossing it).
+        changed). ``last_membership_ijk`` is then the (M, 3) ijk of the voxels that entered (sign +1
+        in ``last_membership_sign``) or left (−1) the set of voxels with at least ``min_hits`` hits
+        (inserted, evicted, hits crossing it).
         Raises FrameError for indices beyond ±2^20 voxels."""
         for name in ("ijk", "evicted_ijk"):
             a = getattr(up, name)
@@ -94,13 +96,14 @@ class VoxelStore:
             self.clear()
             everything = True
         ev = pack_ijk(up.evicted_ijk) if len(up.evicted_ijk) else np.zeros(0, np.int64)
-        member = [np.zeros((0, 3), np.int64)]
+        member, sign = [np.zeros((0, 3), np.int64)], [np.zeros(0, np.int8)]
         if len(ev) and len(self.keys):  # evictions: one compaction pass
             pos = np.minimum(np.searchsorted(self.keys, ev), len(self.keys) - 1)
             hit = pos[self.keys[pos] == ev]
             if len(hit):
                 hit = np.unique(hit)
                 member.append(self.ijk_[hit][self.hits[hit] >= min_hits].astype(np.int64))
+                sign.append(np.full(len(member[-1]), -1, np.int8))
                 keep = np.ones(len(self.keys), bool)
                 keep[hit] = False
                 for f in ("keys",) + self.FIELDS:
@@ -113,16 +116,19 @@ class VoxelStore:
         if found.any():  # re-observed voxels: overwritten in place
             flip = (self.hits[at[found]] >= min_hits) != (vals["hits"][found] >= min_hits)
             member.append(vals["ijk_"][found][flip].astype(np.int64))
+            sign.append(np.where(vals["hits"][found][flip] >= min_hits, 1, -1).astype(np.int8))
             for f, v in vals.items():
                 getattr(self, f)[at[found]] = v[found]
         fresh = ~found
         if fresh.any():  # new voxels: inserted in key order
             member.append(vals["ijk_"][fresh][vals["hits"][fresh] >= min_hits].astype(np.int64))
+            sign.append(np.ones(len(member[-1]), np.int8))
             a = at[fresh]
             self.keys = np.insert(self.keys, a, new_keys[fresh])
             for f, v in vals.items():
                 setattr(self, f, np.insert(getattr(self, f), a, v[fresh], axis=0))
         self.last_membership_ijk = np.concatenate(member)
+        self.last_membership_sign = np.concatenate(sign)
         if everything:
             return None
         return np.concatenate([up.ijk, up.evicted_ijk]).astype(np.int64)
@@ -216,10 +222,13 @@ class GridBuilder:
         self.world = _WorldLayers(self.s.unknown_kg_m2)
         self._rebuild = True                      # next build recomputes every cell
         self._dirty_cols: list[np.ndarray] = []   # (M, 2) voxel columns touched since the last build
-        self._member_cols: list[np.ndarray] = []  # (M, 3) voxels that entered or left the kept set (bands may move)
+        self._member_cols: list[np.ndarray] = []  # (M, 4) i, j, k, ±1: voxels that entered/left the kept set
+        self._near: dict[int, tuple[np.ndarray, ...]] = {}  # tile -> near-ground pairs (h sorted, R, C, voxel key)
         self._act: tuple[int, int, int, int] | None = None  # active tiles (tx0, tx1, ty0, ty1): the window ± 1 tile
         self._band: dict[int, float] = {}         # tile key -> ground band (m)
+        self._rebuild_bands = True
         self._gz_version = -1
+        self._rebuild_bands = True
         self.cells_recomputed = 0                 # cells recomputed by the last build (all cells on a rebuild)
 
     def apply(self, up: MapUpdate) -> None:
@@ -232,7 +241,8 @@ class GridBuilder:
             return
         if not self._rebuild and len(changed):
             self._dirty_cols.append(changed[:, :2])
-            self._member_cols.append(self.store.last_membership_ijk)
+            self._member_cols.append(np.column_stack([self.store.last_membership_ijk,
+                                                      self.store.last_membership_sign.astype(np.int64)]))
         if n_before and not len(self.store):
             self._rebuild = True
         if self._all_dirty or not len(changed):
@@ -417,6 +427,11 @@ class GridBuilder:
         tx, ty = self.ground.tile_of((np.array([K[0], K[0] + n - 1]) + 0.5) * res, (np.array([K[1], K[1] + n - 1]) + 0.5) * res)
         return int(tx[0]), int(tx[1]), int(ty[0]), int(ty[1])
 
+    def _all_active(self) -> list[int]:
+        tx0, tx1, ty0, ty1 = self._act
+        tx, ty = np.meshgrid(np.arange(tx0, tx1 + 1), np.arange(ty0, ty1 + 1), indexing="ij")
+        return (tx.ravel() * _TK + ty.ravel()).tolist()
+
     def _in_active(self, R: np.ndarray, C: np.ndarray) -> np.ndarray:
         tx0, tx1, ty0, ty1 = self._act
         res = self.s.resolution_m
@@ -561,6 +576,7 @@ class GridBuilder:
             self._act = None
             self.world = world = _WorldLayers(self.s.unknown_kg_m2)
             self._band = {}
+            self._rebuild_bands = True
         entering = self._set_active(self._active_for(K, n))
         tx0, tx1, ty0, ty1 = self._act
         n_act = (tx1 - tx0 + 1) * (ty1 - ty0 + 1)
@@ -573,7 +589,7 @@ class GridBuilder:
         self._refresh_ground_z(changed)
         gz = world.a["ground_z"].reshape(-1)
         dcols = np.concatenate(self._dirty_cols) if self._dirty_cols else np.zeros((0, 2), np.int64)
-        mijk = np.concatenate(self._member_cols) if self._member_cols else np.zeros((0, 3), np.int64)
+        mijk = np.concatenate(self._member_cols) if self._member_cols else np.zeros((0, 4), np.int64)
         self._dirty_cols, self._member_cols = [], []
         self._rebuild = False
         full = changed | entering  # tiles whose every cell is recomputed
@@ -590,51 +606,81 @@ class GridBuilder:
         DR, DC = cells_of(dcols)
         keep = self._in_active(DR, DC)
         DR, DC = DR[keep], DC[keep]
-        extra: list[np.ndarray] = []  # flat indices of further dirty cells (ground band moved past their voxels)
-        if adaptive and len(mijk):
-            # tiles whose band may have moved: a voxel near the ground plane (|h| ≤ cap) came or went
-            MR, MC = cells_of(mijk)
-            f = world.flat_index(MR, MC)
-            ok = (f >= 0) & self._in_active(MR, MC)
-            h = (np.repeat(mijk[:, 2], sub * sub) + 0.5) * vs - gz[np.maximum(f, 0)]
+        extra_R: list[np.ndarray] = []  # further dirty cells: the ground band moved past one of their voxels
+        extra_C: list[np.ndarray] = []
+        if self._rebuild_bands:
+            self._near = {}
+        for t in list(self._near):  # forget tiles no longer active
+            if not len(active_keys(np.array([t], np.int64))):
+                del self._near[t]
+        if adaptive:
             cap = max(floor, self.s.max_ground_tol_m)
-            near = ok & np.isfinite(h) & (np.abs(h) <= cap)
-            band_tiles = np.setdiff1d(np.unique(self._tile_keys(MR[near], MC[near])), np.array(sorted(full), np.int64))
-        else:
-            band_tiles = np.zeros(0, np.int64)
-        recompute = np.union1d(band_tiles, np.array(sorted(full), np.int64)) if adaptive else np.zeros(0, np.int64)
-        if len(recompute):
-            TR, TC = self._tile_cells(recompute)
-            v, PR, PC, f, _ = self._pairs_of_cells(TR, TC)
-            h = self._height(v, gz[f])
-            tk = self._tile_keys(PR, PC)
-            uk, band, inv = tile_bands(h, tk, vs, self.s)
-            new = dict(zip(uk.tolist(), band.tolist(), strict=True))
-            moved = []
-            for t in recompute.tolist():
-                b, old = new.get(t, floor), self._band.get(t, floor)
-                if t not in full and b != old:
-                    moved.append((t, min(b, old), max(b, old)))
-                if t in new:
-                    self._band[t] = b
-                else:
-                    self._band.pop(t, None)
-            if moved:  # a pair changes side (ground / not ground) iff lo < h <= hi
-                mk = np.array([m[0] for m in moved], np.int64)
-                lo = np.array([m[1] for m in moved])
-                hi = np.array([m[2] for m in moved])
-                order = np.argsort(mk)
-                mk, lo, hi = mk[order], lo[order], hi[order]
-                j = np.minimum(np.searchsorted(mk, tk), len(mk) - 1)
-                hit = (mk[j] == tk) & (h > lo[j]) & (h <= hi[j])
-                extra.append(f[hit])
+            refetch = set(full) | {t for t in active_keys(np.array(sorted(set(self._all_active()) - set(self._near)), np.int64)).tolist()}
+            moved: dict[int, tuple[float, float]] = {}
+            if len(mijk):
+                # voxels near the ground plane (|h| ≤ cap) that came or went: the tile's band may move
+                MR, MC = cells_of(mijk[:, :3])
+                rep = sub * sub
+                msign = np.repeat(mijk[:, 3], rep)
+                mkey = np.repeat(pack_ijk(mijk[:, :3]), rep)
+                f = world.flat_index(MR, MC)
+                ok = (f >= 0) & self._in_active(MR, MC)
+                h = (np.repeat(mijk[:, 2], rep) + 0.5) * vs - gz[np.maximum(f, 0)]
+                near = ok & np.isfinite(h) & (np.abs(h) <= cap)
+                tk = self._tile_keys(MR, MC)
+                sel = np.flatnonzero(near & ~np.isin(tk, np.array(sorted(refetch), np.int64)))
+                if len(sel):
+                    order = sel[np.argsort(tk[sel], kind="stable")]
+                    ks = tk[order]
+                    starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
+                    ends = np.r_[starts[1:], len(ks)]
+                    for a, b in zip(starts, ends, strict=True):  # one merge per tile, not per voxel
+                        t = int(ks[a])
+                        o = order[a:b]
+                        got = _multiset_update(self._near[t], h[o], MR[o], MC[o], mkey[o], msign[o])
+                        if got is None:  # an ambiguous removal: fetch the tile's pairs again
+                            refetch.add(t)
+                            continue
+                        self._near[t] = got
+                        b_new, b_old = _band_of_sorted(got[0], vs, self.s), self._band.get(t, floor)
+                        if b_new != b_old:
+                            moved[t] = (min(b_new, b_old), max(b_new, b_old))
+                        self._band[t] = b_new
+            if refetch:
+                TR, TC = self._tile_cells(np.array(sorted(refetch), np.int64))
+                v, PR, PC, f, _ = self._pairs_of_cells(TR, TC)
+                h = self._height(v, gz[f])
+                tk = self._tile_keys(PR, PC)
+                near = np.isfinite(h) & (np.abs(h) <= cap)
+                vkey = st.keys[v]
+                order = np.flatnonzero(near)
+                order = order[np.lexsort((h[order], tk[order]))]
+                ks = tk[order]
+                starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]]) if len(ks) else np.zeros(0, np.int64)
+                ends = np.r_[starts[1:], len(ks)] if len(ks) else np.zeros(0, np.int64)
+                got_t = {}
+                for a, b in zip(starts, ends, strict=True):
+                    o = order[a:b]
+                    got_t[int(ks[a])] = (h[o], PR[o], PC[o], vkey[o])
+                empty = (np.zeros(0), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64))
+                for t in refetch:
+                    got = got_t.get(t, empty)
+                    self._near[t] = got
+                    b_new, b_old = _band_of_sorted(got[0], vs, self.s), self._band.get(t, floor)
+                    if t not in full and b_new != b_old:
+                        moved[t] = (min(b_new, b_old), max(b_new, b_old))
+                    self._band[t] = b_new
+            for t, (lo, hi) in moved.items():  # a pair changes side (ground / not ground) iff lo < h <= hi
+                hs, R, C, _ = self._near[t]
+                a, b = np.searchsorted(hs, lo, "right"), np.searchsorted(hs, hi, "right")
+                extra_R.append(R[a:b])
+                extra_C.append(C[a:b])
+        self._rebuild_bands = False
         if full:
             FR, FC = self._tile_cells(np.array(sorted(full), np.int64))
             DR, DC = np.r_[DR, FR], np.r_[DC, FC]
-        if extra:
-            e = np.concatenate(extra)
-            H, W = world.shape
-            DR, DC = np.r_[DR, world.r0 + e // W], np.r_[DC, world.c0 + e % W]
+        if extra_R:
+            DR, DC = np.r_[DR, np.concatenate(extra_R)], np.r_[DC, np.concatenate(extra_C)]
         if not len(DR):
             self.cells_recomputed = 0
             return
@@ -647,6 +693,41 @@ class GridBuilder:
         for k, a in out.items():
             world.a[k].reshape(-1)[cells] = a
         self.cells_recomputed = int(len(cells)) if len(full) < n_act else int(world.a["known"].size)
+
+
+def _multiset_update(near: tuple[np.ndarray, ...], h: np.ndarray, R: np.ndarray, C: np.ndarray, key: np.ndarray,
+                     sign: np.ndarray) -> tuple[np.ndarray, ...] | None:
+    """A tile's near-ground pairs (h ascending, R, C, voxel key) with pairs added (sign +1) and
+    removed (−1); None when a removal is ambiguous (ties in h, repeated removals): refetch then."""
+    hs, Rs, Cs, Ks = near
+    add, rm = sign > 0, sign < 0
+    if add.any():
+        o = np.argsort(h[add], kind="stable")
+        pos = np.searchsorted(hs, h[add][o], "right")
+        hs, Rs, Cs, Ks = (np.insert(hs, pos, h[add][o]), np.insert(Rs, pos, R[add][o]), np.insert(Cs, pos, C[add][o]),
+                          np.insert(Ks, pos, key[add][o]))
+    if rm.any():
+        rh = h[rm]
+        pos = np.searchsorted(hs, rh, "left")
+        if len(np.unique(pos)) != len(pos) or (pos >= len(hs)).any():
+            return None
+        if not (np.array_equal(hs[pos], rh) and np.array_equal(Ks[pos], key[rm]) and np.array_equal(Rs[pos], R[rm])
+                and np.array_equal(Cs[pos], C[rm])):
+            return None
+        hs, Rs, Cs, Ks = np.delete(hs, pos), np.delete(Rs, pos), np.delete(Cs, pos), np.delete(Ks, pos)
+    return hs, Rs, Cs, Ks
+
+
+def _band_of_sorted(hs: np.ndarray, voxel_size_m: float, s: GridSettings) -> float:
+    """The band of one tile from its near-ground pair heights — :func:`tile_bands`' formula."""
+    floor = 0.6 * voxel_size_m + 0.05
+    cap = max(floor, s.max_ground_tol_m)
+    if len(hs) < 20:
+        return floor
+    centre = float(np.median(hs))
+    under = centre - hs[hs < centre]
+    spread = float(np.percentile(under, 95)) if len(under) else 0.0
+    return float(np.clip(centre + spread, floor, cap))
 
 
 def _lowest_of_sorted(ijk: np.ndarray) -> np.ndarray:
