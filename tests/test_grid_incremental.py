@@ -101,3 +101,26 @@ def test_a_build_without_changes_recomputes_nothing_and_a_small_update_only_its_
     b.apply(_update(rng, obst, 1, 0.1))
     _assert_same(b, np.array([0.3, 0.2]))
     assert 0 < b.cells_recomputed <= 5
+
+
+def test_the_voxel_store_matches_a_dictionary_of_voxels_over_random_updates_and_evictions():
+    from services.grid_publisher.grid import VoxelStore
+
+    rng = np.random.default_rng(11)
+    st, ref = VoxelStore(), {}
+    for seq in range(40):
+        ijk = rng.integers(-30, 30, (rng.integers(0, 400), 3))  # repeats inside an update: the last wins
+        ev = rng.integers(-30, 30, (rng.integers(0, 200), 3))
+        full = seq == 25
+        up = _update(rng, ijk, seq, 0.1, evicted=ev, full=full, hits_max=4)
+        st.apply(up, min_hits=2)
+        if full:
+            ref = {}
+        for e in map(tuple, ev.tolist()):
+            ref.pop(e, None)
+        for r, key in enumerate(map(tuple, ijk.tolist())):
+            ref[key] = (float(up.density_max_kg_m2[r]), float(up.p_plants[r]), int(up.class_id[r]), int(up.hits[r]))
+        assert np.all(np.diff(st.keys) > 0)
+        got = {tuple(v): (float(d), float(p), int(c), int(h)) for v, d, p, c, h in
+               zip(st.ijk().tolist(), st.density_max, st.p_plants, st.class_id, st.hits, strict=True)}
+        assert got == ref
