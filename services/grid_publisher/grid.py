@@ -8,6 +8,13 @@ into a robot-centred multi-layer grid (grid_map style: named float32 layers, one
   remaining voxels of its Z column; cells that saw only ground = 0; never seen = ``unknown_kg_m2``
   (the robot mass read as kg/m², the paper's initial value: unknown space is costly).
 
+- :class:`GridBuilder` keeps the per-cell layers on the world cell lattice for the tiles around
+  the window and, per build, recomputes only the cells the MapUpdates since the last build touched
+  (plus the cells of tiles whose ground plane changed, and those a moved ground band passes); the
+  window is a crop. :meth:`GridBuilder.full_layers` recomputes the window from every voxel: the
+  reference the incremental result equals exactly (tests/test_grid_incremental.py). A tile's ground
+  band is computed over the whole tile, so a cell's values never depend on where the window is.
+
 Layers: ``density_kg_m2`` (kg/m²), ``known`` (1/0), ``ground_z`` (m, world; NaN without a ground
 plane), ``max_height`` (m above ground of the highest kept voxel top; 0 for bare ground, NaN
 unknown), ``p_plants`` (of the densest voxel of the column: obstacle voxels, else ground voxels;
@@ -249,7 +256,12 @@ class GridBuilder:
             return
         vs = self.store.voxel_size_m
         tx, ty = self.ground.tile_of((changed[:, 0] + 0.5) * vs, (changed[:, 1] + 0.5) * vs)
-        tiles = set(zip(tx.tolist(), ty.tolist(), strict=True)) if len(tx) < 100_000 else None
+        if len(tx) < 100_000:
+            u = np.unique(tx * _TK + ty)  # a few tiles: the set is built from those, not per voxel
+            ux = (u + _TK // 2) // _TK
+            tiles = set(zip(ux.tolist(), (u - ux * _TK).tolist(), strict=True))
+        else:
+            tiles = None
         if tiles is None:
             self._all_dirty = True
         else:
