@@ -7,7 +7,8 @@ moves 0.15 m. The builder is incremental (only the touched cells are recomputed,
 crop); after each build the same window is also recomputed from every voxel (the full build, the
 reference) and compared. JSON keys: ``hz`` (median wall-clock build), ``hz_cpu``, ``build_ms_p50/p95``
 (incremental), ``full_build_ms_p50/p95``, ``cells_recomputed_p50``, ``identical`` (incremental ==
-full on every step), ``apply_ms_p50``, ``voxels``, ``cells``.
+full on every step), ``apply_ms_p50``, ``voxels``, ``cells``; ``large_apply_ms_p50/p95/mean`` (apply
+only: ``--update`` voxels, half re-observed, half new, per MapUpdate on a ``--large``-voxel map, ``large_voxels``).
 """
 from __future__ import annotations
 
@@ -26,6 +27,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, default=30, help="update + build steps timed")
     p.add_argument("--update", type=int, default=20000, help="voxels changed per MapUpdate")
     p.add_argument("--size", type=float, default=40.0, help="grid side, m (0.1 m cells)")
+    p.add_argument("--large", type=int, default=1_500_000, help="voxels of the large map of the apply-only case (0: skip)")
 
 
 def _update(ijk: np.ndarray, dens: np.ndarray, seq: int) -> MapUpdate:
@@ -35,6 +37,27 @@ def _update(ijk: np.ndarray, dens: np.ndarray, seq: int) -> MapUpdate:
                      density_mean_kg_m2=dens.astype(np.float32), p_plants=np.full(m, 0.5, np.float32),
                      class_id=np.full(m, 2, np.uint8), last_seen_ns=np.zeros(m, np.int64),
                      evicted_ijk=np.zeros((0, 3), np.int32))
+
+
+def _large_apply(n: int, update: int, steps: int) -> dict:
+    """Apply-only timing of the voxel store on a large flat map (the merge cost of new voxels)."""
+    rng = np.random.default_rng(1)
+    h = int(np.ceil(np.sqrt(n))) // 2
+    i, j = np.meshgrid(np.arange(-h, h), np.arange(-h, h), indexing="ij")
+    g = np.stack([i.ravel(), j.ravel(), np.zeros(i.size, np.int64)], axis=1)[:n]
+    b = GridBuilder(GridSettings())
+    b.apply(_update(g, np.zeros(len(g)), 0))
+    ms = []
+    for s in range(steps):
+        re = g[rng.choice(len(g), update // 2, replace=False)]
+        new = np.stack([rng.integers(-h, h, update - len(re)), rng.integers(-h, h, update - len(re)),
+                        rng.integers(1, 40, update - len(re))], axis=1)
+        up = np.concatenate([re, new])
+        t0 = time.perf_counter()
+        b.apply(_update(up, np.zeros(len(up)), 1 + s))
+        ms.append((time.perf_counter() - t0) * 1e3)
+    return {"large_apply_ms_p50": round(float(np.median(ms)), 2), "large_apply_ms_p95": round(float(np.percentile(ms, 95)), 2),
+            "large_apply_ms_mean": round(float(np.mean(ms)), 2), "large_voxels": len(b.store)}
 
 
 def main(args: argparse.Namespace) -> int:
@@ -83,5 +106,9 @@ def main(args: argparse.Namespace) -> int:
           f"apply {result['apply_ms_p50']} ms per {args.update}-voxel update, load {result['load_avg_1min']}; "
           f"incremental ({result['cells_recomputed_p50']} cells recomputed) vs full build p50 {result['build_ms_p50']} vs "
           f"{result['full_build_ms_p50']} ms, identical: {result['identical']}")
+    if args.large > 0:
+        result.update(_large_apply(args.large, args.update, max(args.steps, 30)))
+        print(f"grid: apply on a {result['large_voxels']}-voxel map: p50 {result['large_apply_ms_p50']} ms, "
+              f"p95 {result['large_apply_ms_p95']} ms, mean {result['large_apply_ms_mean']} ms per {args.update}-voxel update")
     write_json(args.json, result)
     return 0

@@ -49,9 +49,24 @@ def unpack_keys(keys: np.ndarray) -> np.ndarray:
 
 
 class VoxelStore:
-    """The grid publisher's copy of the map: sorted keys plus per-voxel attributes."""
+    """The grid publisher's copy of the map: packed keys plus per-voxel attributes.
+
+    Storage (so that applying an update costs O(update · log map), amortised, not O(map)): the
+    attribute arrays are filled up to ``_n`` physical slots (with spare capacity); slots
+    [0, ``_m``) are the *main* run, sorted by key; new voxels are appended after it and indexed by
+    a small sorted side buffer (``_bk`` keys, ``_bi`` their slots). Evicted voxels become dead
+    slots (``_alive`` False); re-inserting an evicted main key revives its slot. When the buffer
+    exceeds 1/8 of the main run, or dead slots 1/8 of all slots, everything alive is merged into
+    one sorted main run (amortised geometric).
+
+    Public arrays ``keys``, ``ijk_``, ``density_max``, ``p_plants``, ``class_id``, ``hits`` are the
+    voxels in key order (reading them merges first). :meth:`col` gives the physical arrays (no
+    merge) that :meth:`key_order` / :meth:`range_slots` index — what the grid builder uses.
+    """
 
     FIELDS = ("ijk_", "density_max", "p_plants", "class_id", "hits")
+    _DTYPES = {"keys": (np.int64, ()), "ijk_": (np.int32, (3,)), "density_max": (np.float32, ()),
+               "p_plants": (np.float32, ()), "class_id": (np.uint8, ()), "hits": (np.uint32, ())}
 
     def __init__(self) -> None:
         self.voxel_size_m: float | None = None
@@ -60,16 +75,82 @@ class VoxelStore:
         self.last_membership_sign = np.zeros(0, np.int8)
         self.clear()
 
+    def _alloc(self, cap: int) -> dict[str, np.ndarray]:
+        return {f: np.zeros((cap,) + shp, dt) for f, (dt, shp) in self._DTYPES.items()}
+
     def clear(self) -> None:
-        self.keys = np.zeros(0, np.int64)
-        self.ijk_ = np.zeros((0, 3), np.int32)
-        self.density_max = np.zeros(0, np.float32)
-        self.p_plants = np.zeros(0, np.float32)
-        self.class_id = np.zeros(0, np.uint8)
-        self.hits = np.zeros(0, np.uint32)
+        self._a = self._alloc(0)
+        self._alive = np.zeros(0, bool)
+        self._n = self._m = self._live = 0
+        self._bk = np.zeros(0, np.int64)
+        self._bi = np.zeros(0, np.int64)
 
     def __len__(self) -> int:
-        return len(self.keys)
+        return self._live
+
+    def col(self, name: str) -> np.ndarray:
+        """Physical array ``name`` (slots [0, _n), dead ones included; no merge)."""
+        return self._a[name][:self._n]
+
+    def key_order(self) -> np.ndarray:
+        """Slots of the live voxels in key order (a merge of the main run and the buffer; O(map))."""
+        ma = np.flatnonzero(self._alive[:self._m]) if self._live < self._m + len(self._bk) else np.arange(self._m)
+        B = len(self._bk)
+        if not B:
+            return ma
+        dest = np.searchsorted(self._a["keys"][ma], self._bk) + np.arange(B)
+        out = np.empty(len(ma) + B, np.int64)
+        mask = np.ones(len(out), bool)
+        mask[dest] = False
+        out[dest] = self._bi
+        out[mask] = ma
+        return out
+
+    def range_slots(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """Slots of the live voxels with lo[q] ≤ key ≤ hi[q] for the disjoint sorted ranges q, in key order."""
+        mk = self._a["keys"][:self._m]
+        parts = []
+        for keys, base in ((mk, None), (self._bk, self._bi)):
+            a, b = np.searchsorted(keys, lo, "left"), np.searchsorted(keys, hi, "right")
+            cnt = b - a
+            tot = int(cnt.sum())
+            if not tot:
+                continue
+            idx = np.repeat(a - np.r_[0, np.cumsum(cnt)[:-1]], cnt) + np.arange(tot)
+            parts.append(idx if base is None else base[idx])
+        if not parts:
+            return np.zeros(0, np.int64)
+        idx = np.concatenate(parts)
+        if len(parts) > 1:
+            idx = idx[np.argsort(self._a["keys"][idx], kind="stable")]
+        return idx[self._alive[idx]] if self._live < self._m + len(self._bk) else idx
+
+    def compact(self) -> None:
+        """Merge the buffer into the main run and drop dead slots."""
+        if self._n == self._m and self._live == self._m:
+            return
+        order = self.key_order()
+        n = len(order)
+        new = self._alloc(n + max(n // 4, 1024))
+        for f, a in self._a.items():
+            new[f][:n] = a[order]
+        self._a = new
+        self._alive = np.zeros(len(new["keys"]), bool)
+        self._alive[:n] = True
+        self._n = self._m = self._live = n
+        self._bk = np.zeros(0, np.int64)
+        self._bi = np.zeros(0, np.int64)
+
+    def _sorted(self, name: str) -> np.ndarray:
+        self.compact()
+        return self._a[name][:self._n]
+
+    keys = property(lambda self: self._sorted("keys"))
+    ijk_ = property(lambda self: self._sorted("ijk_"))
+    density_max = property(lambda self: self._sorted("density_max"))
+    p_plants = property(lambda self: self._sorted("p_plants"))
+    class_id = property(lambda self: self._sorted("class_id"))
+    hits = property(lambda self: self._sorted("hits"))
 
     def ijk(self) -> np.ndarray:
         """(M, 3) int32 voxel indices, in key order."""
@@ -102,38 +183,80 @@ class VoxelStore:
         if up.full:
             self.clear()
             everything = True
+        A, alive = self._a, self._alive
+        mk = A["keys"][:self._m]
         ev = pack_ijk(up.evicted_ijk) if len(up.evicted_ijk) else np.zeros(0, np.int64)
         member, sign = [np.zeros((0, 3), np.int64)], [np.zeros(0, np.int8)]
-        if len(ev) and len(self.keys):  # evictions: one compaction pass
-            pos = np.minimum(np.searchsorted(self.keys, ev), len(self.keys) - 1)
-            hit = pos[self.keys[pos] == ev]
+        if len(ev) and self._live:  # evictions: dead slots (main run) / out of the buffer
+            pm = np.minimum(np.searchsorted(mk, ev), max(self._m - 1, 0))
+            hm = pm[(pm < self._m) & (mk[pm] == ev)] if self._m else np.zeros(0, np.int64)
+            hm = np.unique(hm[alive[hm]])
+            hb = np.zeros(0, np.int64)
+            if len(self._bk):
+                pb = np.minimum(np.searchsorted(self._bk, ev), len(self._bk) - 1)
+                hb = np.unique(pb[self._bk[pb] == ev])
+            hit = np.concatenate([hm, self._bi[hb]])
             if len(hit):
-                hit = np.unique(hit)
-                member.append(self.ijk_[hit][self.hits[hit] >= min_hits].astype(np.int64))
+                if len(hm) and len(hb):
+                    hit = hit[np.argsort(A["keys"][hit], kind="stable")]
+                member.append(A["ijk_"][hit][A["hits"][hit] >= min_hits].astype(np.int64))
                 sign.append(np.full(len(member[-1]), -1, np.int8))
-                keep = np.ones(len(self.keys), bool)
-                keep[hit] = False
-                for f in ("keys",) + self.FIELDS:
-                    setattr(self, f, getattr(self, f)[keep])
+                alive[hit] = False
+                self._live -= len(hit)
+                if len(hb):
+                    self._bk, self._bi = np.delete(self._bk, hb), np.delete(self._bi, hb)
         vals = {"ijk_": up.ijk[sel].astype(np.int32), "density_max": up.density_max_kg_m2[sel], "p_plants": up.p_plants[sel],
                 "class_id": up.class_id[sel], "hits": up.hits[sel]}
-        at = np.searchsorted(self.keys, new_keys)
-        found = at < len(self.keys)
-        found[found] = self.keys[at[found]] == new_keys[found]
+        at = np.minimum(np.searchsorted(mk, new_keys), max(self._m - 1, 0))
+        inm = (at < self._m) & (mk[at] == new_keys) if self._m else np.zeros(len(new_keys), bool)
+        am = inm.copy()
+        am[inm] = alive[at[inm]]
+        inb = np.zeros(len(new_keys), bool)
+        bt = np.zeros(len(new_keys), np.int64)
+        if len(self._bk):
+            bt = np.minimum(np.searchsorted(self._bk, new_keys), len(self._bk) - 1)
+            inb = self._bk[bt] == new_keys
+        found = am | inb
+        slot = np.where(am, at, self._bi[bt] if len(self._bk) else 0)
         if found.any():  # re-observed voxels: overwritten in place
-            flip = (self.hits[at[found]] >= min_hits) != (vals["hits"][found] >= min_hits)
+            s = slot[found]
+            flip = (A["hits"][s] >= min_hits) != (vals["hits"][found] >= min_hits)
             member.append(vals["ijk_"][found][flip].astype(np.int64))
             sign.append(np.where(vals["hits"][found][flip] >= min_hits, 1, -1).astype(np.int8))
             for f, v in vals.items():
-                getattr(self, f)[at[found]] = v[found]
+                A[f][s] = v[found]
         fresh = ~found
-        if fresh.any():  # new voxels: inserted in key order
+        if fresh.any():  # new voxels: revive a dead main slot, else appended and indexed by the buffer
             member.append(vals["ijk_"][fresh][vals["hits"][fresh] >= min_hits].astype(np.int64))
             sign.append(np.ones(len(member[-1]), np.int8))
-            a = at[fresh]
-            self.keys = np.insert(self.keys, a, new_keys[fresh])
-            for f, v in vals.items():
-                setattr(self, f, np.insert(getattr(self, f), a, v[fresh], axis=0))
+            rev = inm & ~am
+            if rev.any():
+                s = at[rev]
+                for f, v in vals.items():
+                    A[f][s] = v[rev]
+                alive[s] = True
+            app = fresh & ~rev
+            k = int(app.sum())
+            if k:
+                if self._n + k > len(alive):  # grow geometrically
+                    cap = max(2 * len(alive), self._n + k, 1024)
+                    new = self._alloc(cap)
+                    for f, a in A.items():
+                        new[f][:self._n] = a[:self._n]
+                    na = np.zeros(cap, bool)
+                    na[:self._n] = alive[:self._n]
+                    self._a, self._alive = A, alive = new, na
+                s = np.arange(self._n, self._n + k)
+                A["keys"][s] = new_keys[app]
+                for f, v in vals.items():
+                    A[f][s] = v[app]
+                alive[s] = True
+                pos = np.searchsorted(self._bk, new_keys[app])
+                self._bk, self._bi = np.insert(self._bk, pos, new_keys[app]), np.insert(self._bi, pos, s)
+                self._n += k
+            self._live += int(fresh.sum())
+        if len(self._bk) > self._m // 8 or self._n - self._live > self._n // 8:
+            self.compact()
         self.last_membership_ijk = np.concatenate(member)
         self.last_membership_sign = np.concatenate(sign)
         if everything:
@@ -267,21 +390,25 @@ class GridBuilder:
         else:
             self._dirty = (self._dirty or set()) | tiles
 
-    def _refit_ground(self, ijk: np.ndarray) -> None:
+    def _refit_ground(self) -> None:
         vs = self.store.voxel_size_m
+
+        def all_ijk():  # every voxel in key order (only when a refit needs them: O(map))
+            return self.store.col("ijk_")[self.store.key_order()]
         now = time.monotonic()
         if not self._all_dirty and now - self._last_refit < self.s.ground_refit_s:
             new_tiles = {t for t in (self._dirty or ()) if t not in self.ground.level}
             if new_tiles:  # tiles never seen get a plane at once; the others wait for the period
-                self._refit_tiles(ijk, new_tiles)
+                self._refit_tiles(all_ijk(), new_tiles)
                 self._dirty -= new_tiles
             return
         self._last_refit = now
         if self._all_dirty:
+            ijk = all_ijk()
             low = ijk[_lowest_of_sorted(ijk)]
             self.ground.refit((low + 0.5) * vs, None)
         elif self._dirty:
-            self._refit_tiles(ijk, set(self._dirty))
+            self._refit_tiles(all_ijk(), set(self._dirty))
         self._all_dirty = False
         self._dirty = set()
 
@@ -317,7 +444,7 @@ class GridBuilder:
         """(voxel index, world row R, world col C) of every (voxel, cell) pair of the voxels ``idx``
         (in key order): a voxel's xy square gives the cells whose centres its sub-samples fall in."""
         vs, res = self.store.voxel_size_m, self.s.resolution_m
-        ijk = self.store.ijk_[idx]
+        ijk = self.store.col("ijk_")[idx]
         sub = max(1, int(round(vs / res)))
         offs = (np.arange(sub) + 0.5) * (vs / sub)
         ox, oy = np.meshgrid(offs, offs, indexing="xy")
@@ -338,7 +465,7 @@ class GridBuilder:
 
     def _height(self, v: np.ndarray, g: np.ndarray) -> np.ndarray:
         vs = self.store.voxel_size_m
-        return (self.store.ijk_[v, 2] + 0.5) * vs - g
+        return (self.store.col("ijk_")[v, 2] + 0.5) * vs - g
 
     def _reduce(self, cell: np.ndarray, ncell: int, v: np.ndarray, h: np.ndarray, tol: np.ndarray) -> dict[str, np.ndarray]:
         """Per cell (index ``cell`` < ``ncell``) of its pairs: the layers of DESIGN §1.6 (flat arrays)."""
@@ -348,7 +475,7 @@ class GridBuilder:
         is_obst = (~is_ground) & (h - 0.5 * vs < s.robot_height_m)  # any part of the voxel below the robot's top
         keep = is_ground | is_obst
         cell, v, h, ob = cell[keep], v[keep], h[keep], is_obst[keep]
-        dens = st.density_max[v]
+        dens = st.col("density_max")[v]
         flat["known"][cell] = 1.0
         density = np.full(ncell, -np.inf, np.float32)
         np.maximum.at(density, cell[ob], dens[ob])
@@ -367,8 +494,8 @@ class GridBuilder:
         best = np.where(has_ob, density, gd)
         win = dens >= best[cell]
         win &= np.where(has_ob[cell], ob, True)
-        flat["p_plants"][cell[win]] = st.p_plants[v[win]]
-        flat["class"][cell[win]] = st.class_id[v[win]].astype(np.float32)
+        flat["p_plants"][cell[win]] = st.col("p_plants")[v[win]]
+        flat["class"][cell[win]] = st.col("class_id")[v[win]].astype(np.float32)
         return flat
 
     # --- the reference: the window from all voxels ----------------------------------------------
@@ -389,10 +516,11 @@ class GridBuilder:
         pad = s.ground.tile_m + 2 * vs
         lo = np.floor((origin - pad) / vs).astype(np.int64)
         hi = np.ceil((origin + n * res + pad) / vs).astype(np.int64)
-        ijk_all = st.ijk_
+        order = st.key_order()
+        ijk_all = st.col("ijk_")[order]
         m = ((ijk_all[:, 0] >= lo[0]) & (ijk_all[:, 0] <= hi[0]) & (ijk_all[:, 1] >= lo[1]) & (ijk_all[:, 1] <= hi[1])
-             & (st.hits >= s.min_hits))
-        v, R, C = self._pairs(np.flatnonzero(m))
+             & (st.col("hits")[order] >= s.min_hits))
+        v, R, C = self._pairs(order[m])
         if not len(v):
             return origin, layers
         h = self._height(v, self._ground_at(R, C))
@@ -420,7 +548,7 @@ class GridBuilder:
             return origin, empty_layers(n, n, self.s.unknown_kg_m2)
         before = dict(self.ground.planes)
         version = self.ground.version
-        self._refit_ground(st.ijk_)
+        self._refit_ground()
         if not self.s.incremental:
             return self.full_layers(robot_xy)
         changed_tiles: set[int] = set()
@@ -496,20 +624,13 @@ class GridBuilder:
         self._gz_version = self.ground.version
 
     def _column_voxels(self, cols: np.ndarray, unique: bool = False) -> np.ndarray:
-        """Indices (key order) of the stored voxels of the unique (i, j) columns ``cols``."""
+        """Slots (key order; :meth:`VoxelStore.col`) of the stored voxels of the unique (i, j) columns ``cols``."""
         if not len(cols):
             return np.zeros(0, np.int64)
         ck = ((cols[:, 0].astype(np.int64) + _OFF) << 21) | (cols[:, 1].astype(np.int64) + _OFF)
         ck = np.sort(ck) if unique else np.unique(ck)
         lo = ck << 21
-        keys = self.store.keys
-        a, b = np.searchsorted(keys, lo, "left"), np.searchsorted(keys, lo | ((1 << 21) - 1), "right")
-        cnt = b - a
-        tot = int(cnt.sum())
-        if not tot:
-            return np.zeros(0, np.int64)
-        starts = np.repeat(a - np.r_[0, np.cumsum(cnt)[:-1]], cnt)
-        return starts + np.arange(tot)
+        return self.store.range_slots(lo, lo | ((1 << 21) - 1))
 
     def _voxel_cols_of_cells(self, R: np.ndarray, C: np.ndarray) -> np.ndarray:
         """(M, 2) voxel columns (i, j) whose xy squares may put a pair in the cells (R, C) (a superset)."""
@@ -559,7 +680,7 @@ class GridBuilder:
         H, W = world.shape
         one = abs(self.store.voxel_size_m - self.s.resolution_m) < 1e-12  # one voxel column per cell and back
         idx = self._column_voxels(self._voxel_cols_of_cells(world.r0 + cells // W, world.c0 + cells % W), unique=one)
-        idx = idx[self.store.hits[idx] >= self.s.min_hits]
+        idx = idx[self.store.col("hits")[idx] >= self.s.min_hits]
         v, PR, PC = self._pairs(idx)
         f = world.flat_index(PR, PC)
         sel = (f >= 0) & want[np.maximum(f, 0)]
@@ -664,7 +785,7 @@ class GridBuilder:
                 h = self._height(v, gz[f])
                 tk = self._tile_keys(PR, PC)
                 near = np.isfinite(h) & (np.abs(h) <= cap)
-                vkey = st.keys[v]
+                vkey = st.col("keys")[v]
                 order = np.flatnonzero(near)
                 order = order[np.lexsort((h[order], tk[order]))]
                 ks = tk[order]

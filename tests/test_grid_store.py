@@ -1,0 +1,93 @@
+"""The grid publisher's voxel store (a sorted main run plus a side buffer of new keys, evicted
+voxels as dead slots, merged now and then) holds exactly what a dictionary of voxels holds after
+every update — read without merging (``key_order`` / ``col`` / ``range_slots``, what the grid
+builder uses) and through the merged key-order arrays — and reports the same membership changes."""
+from __future__ import annotations
+
+import numpy as np
+
+from common.frames import MapUpdate
+from services.grid_publisher.grid import VoxelStore, pack_ijk
+
+
+def _update(rng, ijk, seq, evicted, full=False) -> MapUpdate:
+    ijk = np.asarray(ijk, np.int32).reshape(-1, 3)
+    m = len(ijk)
+    dens = rng.uniform(0, 2400, m).astype(np.float32)
+    return MapUpdate(robot="r1", seq=seq, stamp_ns=seq, frame_id="world", voxel_size_m=0.1, ijk=ijk,
+                     hits=rng.integers(1, 5, m).astype(np.uint32), density_max_kg_m2=dens, density_mean_kg_m2=dens,
+                     p_plants=rng.random(m).astype(np.float32), class_id=rng.integers(0, 7, m).astype(np.uint8),
+                     last_seen_ns=np.zeros(m, np.int64), evicted_ijk=np.asarray(evicted, np.int32).reshape(-1, 3),
+                     full=full)
+
+
+def _contents(st: VoxelStore, slots: np.ndarray) -> dict:
+    c = {f: st.col(f)[slots] for f in ("ijk_", "density_max", "p_plants", "class_id", "hits")}
+    return {tuple(v): (float(d), float(p), int(k), int(h)) for v, d, p, k, h in
+            zip(c["ijk_"].tolist(), c["density_max"], c["p_plants"], c["class_id"], c["hits"], strict=True)}
+
+
+def test_the_buffered_store_equals_a_dictionary_over_random_updates_evictions_and_reinsertions():
+    rng = np.random.default_rng(3)
+    st, ref, min_hits = VoxelStore(), {}, 2
+    seen = np.zeros((0, 3), np.int64)
+    merged_states = 0
+    for seq in range(120):
+        full = seq == 70
+        if seq in (0, 70):
+            ijk = rng.integers(-40, 40, (6000, 3))  # a big main run
+        else:
+            n = int(rng.integers(0, 300))
+            old = seen[rng.integers(0, len(seen), n // 2)] if len(seen) else np.zeros((0, 3), np.int64)
+            ijk = np.concatenate([old, rng.integers(-45, 45, (n - len(old), 3))])  # re-observed + new (+ repeats)
+            ijk = ijk[rng.permutation(len(ijk))]
+        evk = [rng.integers(-45, 45, (int(rng.integers(0, 100)), 3))]
+        if len(seen):  # evict stored voxels (main run and buffer), sometimes re-inserted in the same update
+            evk.append(seen[rng.integers(0, len(seen), int(rng.integers(0, 200)))])
+            if seq % 3 == 0:
+                evk.append(ijk[: len(ijk) // 4])
+        ev = np.concatenate(evk)
+        up = _update(rng, ijk, seq, ev, full=full)
+        before = {} if full else dict(ref)
+        st.apply(up, min_hits=min_hits)
+        if full:
+            ref = {}
+        for e in map(tuple, ev.tolist()):
+            ref.pop(e, None)
+        for r, key in enumerate(map(tuple, ijk.tolist())):
+            ref[key] = (float(up.density_max_kg_m2[r]), float(up.p_plants[r]), int(up.class_id[r]), int(up.hits[r]))
+        seen = np.concatenate([seen, ijk])[-5000:]
+        merged_states += st._n == st._m
+        # read without merging: the live slots in key order
+        slots = st.key_order()
+        keys = st.col("keys")[slots]
+        assert np.all(np.diff(keys) > 0) and len(st) == len(ref) == len(slots)
+        assert np.array_equal(keys, pack_ijk(st.col("ijk_")[slots]))
+        assert _contents(st, slots) == ref
+        # column ranges (the grid builder's lookups) give the live voxels of those columns in key order
+        cols = np.unique(rng.integers(-45, 45, (30, 2)), axis=0)
+        ck = ((cols[:, 0].astype(np.int64) + (1 << 20)) << 21) | (cols[:, 1] + (1 << 20))
+        got = st.range_slots(ck << 21, (ck << 21) | ((1 << 21) - 1))
+        want = keys[np.isin(keys >> 21, ck)]
+        assert np.array_equal(st.col("keys")[got], want)
+        # membership changes: voxels entering / leaving the set with hits >= min_hits
+        kept0 = {k for k, v in before.items() if v[3] >= min_hits}
+        kept1 = {k for k, v in ref.items() if v[3] >= min_hits}
+        mem = st.last_membership_ijk.tolist()
+        sg = st.last_membership_sign.tolist()
+        enter = [tuple(v) for v, s in zip(mem, sg, strict=True) if s > 0]
+        leave = [tuple(v) for v, s in zip(mem, sg, strict=True) if s < 0]
+        net = {}
+        for k in enter:
+            net[k] = net.get(k, 0) + 1
+        for k in leave:
+            net[k] = net.get(k, 0) - 1
+        assert {k for k, v in net.items() if v > 0} == kept1 - kept0
+        assert {k for k, v in net.items() if v < 0} == kept0 - kept1
+        assert all(v in (-1, 0, 1) for v in net.values())
+        if seq % 10 == 9:  # the merged key-order arrays hold the same
+            assert np.all(np.diff(st.keys) > 0)
+            got = {tuple(v): (float(d), float(p), int(c), int(h)) for v, d, p, c, h in
+                   zip(st.ijk().tolist(), st.density_max, st.p_plants, st.class_id, st.hits, strict=True)}
+            assert got == ref
+    assert merged_states < 100  # the buffer was really in use most of the time
