@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.frames import Pose
+from common.frames import LidarScan, Pose
 from replay.importers.output import ImportSink, progress_bar
 from replay.importers.scan import SpinningSensor, build_scan
 
@@ -87,6 +87,26 @@ def pose_frames(T: np.ndarray, scans: list[tuple[int, int]], robot: str) -> Iter
             raise ValueError(f"pose {i}: {e}") from None
 
 
+
+def write_scans(sink: ImportSink, files: list[Path], make_scan, T: np.ndarray | None, robot: str, bar) -> None:
+    """One LidarScan per file, ``make_scan(i, file, seq, counts)``: a file whose scan raises ValueError is
+    skipped and counted; then, with poses ``T`` (file index = pose index), the truth poses of the scans
+    written. Raises when no scan could be written."""
+    done: list[tuple[int, int]] = []  # (file index = pose index, stamp_ns) of the imported scans
+    for i, f in enumerate(files):
+        bar.update(1)
+        try:
+            scan = make_scan(i, f, sink.next_seq("lidar_scan"), sink.scan_counts)
+        except ValueError as e:
+            sink.skip(str(f), e)
+            continue
+        sink.write("lidar_scan", scan)
+        done.append((i, scan.stamp_ns))
+    sink.require_some()
+    if T is not None:
+        for frame in pose_frames(T, done, robot):
+            sink.write("truth_pose", frame)
+
 def import_kitti(root: str | Path, out: str | Path, robot: str, poses: str | Path | None = None,
                  rate_hz: float = 10.0, sensor: SpinningSensor = KITTI_SENSOR, limit: int | None = None,
                  progress: bool = True) -> ImportSink:
@@ -113,23 +133,12 @@ def import_kitti(root: str | Path, out: str | Path, robot: str, poses: str | Pat
             raise ValueError(f"rate {rate_hz} Hz: must be positive")
         stamps = [int(round(i * 1e9 / rate_hz)) for i in range(len(files))]
     bar = progress_bar(progress, len(files), "kitti")
+    def make_scan(i: int, f: Path, seq: int, counts) -> LidarScan:
+        pts = read_bin(f)
+        return build_scan(robot, seq, stamps[i], pts[:, :3], sensor, intensity=pts[:, 3], counts=counts)
+
     with ImportSink(out, robot, importer="kitti", source=str(root)) as sink:
-        done: list[tuple[int, int]] = []
-        for i, f in enumerate(files):
-            bar.update(1)
-            try:
-                pts = read_bin(f)
-                scan = build_scan(robot, sink.next_seq("lidar_scan"), stamps[i], pts[:, :3], sensor,
-                                  intensity=pts[:, 3], counts=sink.scan_counts)
-            except ValueError as e:
-                sink.skip(str(f), e)
-                continue
-            sink.write("lidar_scan", scan)
-            done.append((i, scan.stamp_ns))
-        sink.require_some()
-        if T is not None:
-            for frame in pose_frames(T, done, robot):
-                sink.write("truth_pose", frame)
+        write_scans(sink, files, make_scan, T, robot, bar)
     bar.close()
     return sink
 

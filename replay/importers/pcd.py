@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from replay.importers.kitti import pose_frames, read_kitti_poses
+from common.frames import LidarScan
+from replay.importers.kitti import read_kitti_poses, write_scans
 from replay.importers.output import ImportSink, progress_bar
 from replay.importers.scan import SpinningSensor, build_scan
 
@@ -91,25 +92,14 @@ def import_pcd(root: str | Path, out: str | Path, robot: str, poses: str | Path 
     T = read_kitti_poses(Path(poses)) if poses else None
     if T is not None and len(T) < len(files):
         raise ValueError(f"{poses}: {len(T)} poses for {len(files)} scans")
-    done: list[tuple[int, int]] = []  # (file index = pose index, stamp_ns) of the imported scans
+    def make_scan(i: int, f: Path, seq: int, counts) -> LidarScan:
+        fields = read_fields(f)
+        return build_scan(robot, seq, int(round(i * 1e9 / rate_hz)), fields["xyz"], sensor,
+                          intensity=pick_field(fields, INTENSITY_NAMES), times=pick_field(fields, TIME_NAMES),
+                          ring=pick_field(fields, RING_NAMES), counts=counts)
+
     bar = progress_bar(progress, len(files), "pcd")
     with ImportSink(out, robot, importer="pcd", source=str(root)) as sink:
-        for i, f in enumerate(files):
-            bar.update(1)
-            try:
-                fields = read_fields(f)
-                scan = build_scan(robot, sink.next_seq("lidar_scan"), int(round(i * 1e9 / rate_hz)), fields["xyz"],
-                                  sensor, intensity=pick_field(fields, INTENSITY_NAMES),
-                                  times=pick_field(fields, TIME_NAMES), ring=pick_field(fields, RING_NAMES),
-                                  counts=sink.scan_counts)
-            except ValueError as e:
-                sink.skip(str(f), e)
-                continue
-            sink.write("lidar_scan", scan)
-            done.append((i, scan.stamp_ns))
-        sink.require_some()
-        if T is not None:
-            for frame in pose_frames(T, done, robot):
-                sink.write("truth_pose", frame)
+        write_scans(sink, files, make_scan, T, robot, bar)
     bar.close()
     return sink
