@@ -42,6 +42,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=None, help="KISS-ICP threads (0 = all)")
     p.add_argument("--segments", default="5,10,20", help="segment lengths for the drift, metres")
     p.add_argument("--limit", type=int, default=0, help="use only the first N scans")
+    p.add_argument("--enclosed", type=int, default=0, metavar="SCANS",
+                   help="also time SCANS full 64 000-point XT-32 sweeps ray-cast in an enclosed yard (every ray returns)")
 
 
 # --- metrics ------------------------------------------------------------------------------------
@@ -157,6 +159,72 @@ def run_recording(args) -> dict:
             "voxel_size_m": odo.config.voxel_m, "deskew": odo.config.deskew}
 
 
+def enclosed_yard_sweeps(n_scans: int, seed: int = 0):
+    """XT-32 sweeps (2000 columns × 32 rings, 10 Hz) in a closed 60×40×8 m yard with boxes and posts,
+    so every ray returns: full 64 000-point scans, which open park scenes (sky) never give. The robot
+    drives an arc at 1.5 m/s, 0.15 rad/s; each column is cast from the pose at its own time.
+    Yields (points (N, 3) float32 sensor frame, point_time_s (N,), T_world_lidar at sweep start)."""
+    import open3d as o3d
+
+    from common.geometry import make_T, rot_z
+    from replay.sim.lidar import XT32
+
+    rng = np.random.default_rng(seed)
+    parts = [o3d.geometry.TriangleMesh.create_box(60, 40, 8).translate((-30, -20, -1.2))]
+    for _ in range(40):
+        w, d, h = rng.uniform(0.3, 3.0, 3)
+        parts.append(o3d.geometry.TriangleMesh.create_box(w, d, h * 2).translate(
+            (rng.uniform(-28, 26), rng.uniform(-18, 16), -1.2)))
+    rc = o3d.t.geometry.RaycastingScene()
+    for m in parts:
+        rc.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(m))
+    model = XT32()
+    dirs = model.directions().astype(np.float64)  # (columns, channels, 3) sensor frame
+    col_t = model.column_times_s()
+    v, w = 1.5, 0.15
+
+    def pose(t: np.ndarray) -> np.ndarray:  # (n, 4, 4) on the arc starting at (-12, -8), heading +x
+        yaw = w * t
+        x = -12 + v / w * np.sin(yaw)
+        y = -8 + v / w * (1 - np.cos(yaw))
+        return np.stack([make_T(rot_z(a), (px, py, 0.0)) for a, px, py in zip(yaw, x, y, strict=True)])
+
+    for k in range(n_scans):
+        Tc = pose(k * model.period_s + col_t)  # (columns, 4, 4)
+        d_world = np.einsum("cij,ckj->cki", Tc[:, :3, :3], dirs)
+        o_world = np.broadcast_to(Tc[:, None, :3, 3], d_world.shape)
+        rays = np.concatenate([o_world, d_world], axis=-1).reshape(-1, 6).astype(np.float32)
+        t_hit = rc.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        t_hit = t_hit + rng.normal(0.0, model.range_noise_m, t_hit.shape).astype(np.float32)
+        ok = np.isfinite(t_hit) & (t_hit > model.min_range_m) & (t_hit < model.max_range_m)
+        pts = (dirs.reshape(-1, 3) * t_hit[:, None])[ok].astype(np.float32)
+        times = np.repeat(col_t, model.channels)[ok].astype(np.float32)
+        yield pts, times, Tc[0]
+
+
+def run_enclosed(args) -> dict:
+    """Rate (and drift) of the odometry on full 64 k-point XT-32 sweeps (see enclosed_yard_sweeps)."""
+    sweeps = list(enclosed_yard_sweeps(args.enclosed))
+    odo = LidarOdometry(_config(args))
+    est, gt, times, cpu, npts = [], [], [], [], []
+    for i, (pts, t_s, T) in enumerate(sweeps):
+        t0, c0 = time.perf_counter(), time.process_time()
+        r = odo.register(pts, t_s, int(i * 1e8), i)
+        times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+        if isinstance(r, OdometryResult):
+            est.append(r.T_world_lidar)
+            gt.append(T)
+            npts.append(len(pts))
+    est, gt = np.array(est), np.array(gt)
+    gt_rel = np.einsum("ij,njk->nik", inv_T(gt[0]), gt)
+    drift, _, nseg = relative_drift(gt_rel, est, [5.0, 10.0])
+    t = np.array(times[1:])  # the first sweep only initialises the map
+    return {"frames": len(est), "points_per_scan": float(np.mean(npts)), "hz": float(len(t) / t.sum()),
+            "ms_p50": float(np.median(t) * 1e3), "ms_p95": float(np.percentile(t, 95) * 1e3),
+            "cpu_ms_per_scan": float(np.mean(cpu[1:]) * 1e3), "drift_pct": drift, "segments": nseg}
+
+
 def run_ouster(args) -> dict:
     files = sorted(OUSTER.glob("OS-1-128_*_frame[0-9]_xyz.npy"))
     poses_f = next(OUSTER.glob("OS-1-128_*_poses_kitti.txt"), None)
@@ -187,8 +255,8 @@ def run_ouster(args) -> dict:
 
 
 def main(args: argparse.Namespace) -> int:
-    if not args.recording and not args.ouster:
-        raise ValueError("give --recording PATH (tta sim --scenario park --out PATH) and/or --ouster")
+    if not args.recording and not args.ouster and not args.enclosed:
+        raise ValueError("give --recording PATH (tta sim --scenario park --out PATH), --ouster and/or --enclosed N")
     result: dict = {"load_avg_1min": os.getloadavg()[0]}
     if args.recording:
         r = run_recording(args)
@@ -208,5 +276,14 @@ def main(args: argparse.Namespace) -> int:
             result.update({k: o[k] for k in ("frames", "hz")})
             result["ate_m"] = o["max_diff_m"]
             result["drift_pct"] = 100 * o["max_diff_m"] / max(p["shipped_m"] for p in o["pairs"])
+    if args.enclosed:
+        e = run_enclosed(args)
+        result["enclosed_64k"] = e
+        print(f"enclosed yard: {e['frames']} full sweeps, {e['points_per_scan']:.0f} points/scan, {e['hz']:.1f} Hz "
+              f"(p50 {e['ms_p50']:.0f} ms, p95 {e['ms_p95']:.0f} ms, CPU {e['cpu_ms_per_scan']:.0f} ms/scan), "
+              f"drift {e['drift_pct']:.2f} %")
+        for k in ("frames", "hz", "drift_pct"):
+            result.setdefault(k, e[k])
+        result.setdefault("ate_m", float("nan"))
     write_json(args.json, result)
     return 0
