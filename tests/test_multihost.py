@@ -347,7 +347,8 @@ def test_pipeline_split_over_two_vehicle_hosts_serves_the_grid_to_the_remote_vie
     collector = net.probe("b", "vehicle", background=True, do="collect", key="tta/r1/paths/scores", seconds=45,
                           status_of=PIPELINE_A + PIPELINE_B, stop_after=3)
     assert json.loads(collector.stdout.readline())["ready"]
-    replay = net.tta("a", "replay", str(rec), "--rate", "1.0", "--no-progress", "--wait", "5",
+    # --wait: until the odometry, camera and fusion subscribers are matched (6 services start at once on 2 cores)
+    replay = net.tta("a", "replay", str(rec), "--rate", "1.0", "--no-progress", "--wait", "30",
                      "--keys", "tta/r1/lidar/**", "tta/r1/camera/**", "--mode", "client",
                      "--connect", net.endpoint("a"), "--zenoh-config", net.config("vehicle"), name="replay-a")
     assert replay.p.wait(60) == 0, replay.log()
@@ -358,10 +359,15 @@ def test_pipeline_split_over_two_vehicle_hosts_serves_the_grid_to_the_remote_vie
     assert len(res["got"]) >= 1, f"no paths/scores reached vehicle B: {st}\n{a.log()[-2000:]}\n{b.log()[-2000:]}"
     assert st["map_keeper"]["received"] >= 1 and st["grid_publisher"]["published"] >= 1, st
     # the remote viewer: every probe also puts a scan on lidar/scan, which the router must drop
-    view = wait_for(lambda: (v := net.probe("v", "viewer", do="viewer", status_of=["lidar_odometry"], grid="tta/r1/grid"))
-                    and v["status"]["lidar_odometry"] and v["status"]["lidar_odometry"]["processed"] >= 10 and v, 60,
-                    interval=0.5)
-    assert view, "the odometry did not process the 10 replayed scans (as seen by the viewer)"
+    last: dict = {}
+
+    def viewer_sees_ten_scans():
+        last["view"] = v = net.probe("v", "viewer", do="viewer", status_of=["lidar_odometry"], grid="tta/r1/grid")
+        return v["status"]["lidar_odometry"] and v["status"]["lidar_odometry"]["processed"] >= 10 and v
+
+    view = wait_for(viewer_sees_ten_scans, 60, interval=0.5)
+    assert view, (f"the odometry did not process the 10 replayed scans (as seen by the viewer): {last.get('view')}\n"
+                  f"{(net.work / 'logs-up-a' / 'lidar_odometry.log').read_text()[-3000:]}\n{replay.log()[-2000:]}")
     assert view["grid"] is not None, f"the viewer got no grid over TLS: {view}"
     assert view["grid"]["schema"] == "tta.Grid/1" and "density_kg_m2" in view["grid"]["layers"], view
     assert view["status"]["lidar_odometry"]["received"] == 10, "the viewer's put on lidar/scan reached the odometry"
