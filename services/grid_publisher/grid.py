@@ -304,14 +304,19 @@ class _WorldLayers:
         """New box [rmin − margin, rmax + margin] × [cmin − margin, cmax + margin]; the overlap is kept."""
         r0, c0 = rmin - margin, cmin - margin
         H, W = rmax - rmin + 1 + 2 * margin, cmax - cmin + 1 + 2 * margin
-        new = empty_layers(H, W, self.unknown)
-        oh, ow = self.shape
-        rr0, rr1 = max(r0, self.r0), min(r0 + H, self.r0 + oh)
-        cc0, cc1 = max(c0, self.c0), min(c0 + W, self.c0 + ow)
-        if rr0 < rr1 and cc0 < cc1:
-            for k in new:
-                new[k][rr0 - r0:rr1 - r0, cc0 - c0:cc1 - c0] = self.a[k][rr0 - self.r0:rr1 - self.r0, cc0 - self.c0:cc1 - self.c0]
+        new = self._copy_into(empty_layers(H, W, self.unknown), r0, c0)
         self.a, self.r0, self.c0 = new, r0, c0
+
+    def _copy_into(self, dst: dict[str, np.ndarray], r0: int, c0: int) -> dict[str, np.ndarray]:
+        """Copy the overlap of this box into layers ``dst`` whose cell (0, 0) is world cell (r0, c0)."""
+        H, W = self.shape
+        dh, dw = next(iter(dst.values())).shape
+        rr0, rr1 = max(r0, self.r0), min(r0 + dh, self.r0 + H)
+        cc0, cc1 = max(c0, self.c0), min(c0 + dw, self.c0 + W)
+        if rr0 < rr1 and cc0 < cc1:
+            for k in dst:
+                dst[k][rr0 - r0:rr1 - r0, cc0 - c0:cc1 - c0] = self.a[k][rr0 - self.r0:rr1 - self.r0, cc0 - self.c0:cc1 - self.c0]
+        return dst
 
     def flat_index(self, R: np.ndarray, C: np.ndarray) -> np.ndarray:
         """Flat index into the box of cells (R, C); −1 outside."""
@@ -321,14 +326,7 @@ class _WorldLayers:
         return np.where(ok, r * W + c, -1)
 
     def crop(self, R0: int, C0: int, n: int) -> dict[str, np.ndarray]:
-        out = empty_layers(n, n, self.unknown)
-        H, W = self.shape
-        rr0, rr1 = max(R0, self.r0), min(R0 + n, self.r0 + H)
-        cc0, cc1 = max(C0, self.c0), min(C0 + n, self.c0 + W)
-        if rr0 < rr1 and cc0 < cc1:
-            for k in out:
-                out[k][rr0 - R0:rr1 - R0, cc0 - C0:cc1 - C0] = self.a[k][rr0 - self.r0:rr1 - self.r0, cc0 - self.c0:cc1 - self.c0]
-        return out
+        return self._copy_into(empty_layers(n, n, self.unknown), R0, C0)
 
 
 class GridBuilder:
