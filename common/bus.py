@@ -51,3 +51,13 @@ def wait_connected(session: zenoh.Session, timeout: float = 3.0) -> bool:
             return True
         time.sleep(0.02)
     return False
+
+
+def undeclare_all(entities) -> None:
+    """Undeclare Zenoh entities (subscribers, queryables, publishers, tokens) in order; one that is
+    already gone (session closed, undeclared twice) is skipped, so shutdown always finishes."""
+    for e in entities:
+        try:
+            e.undeclare()
+        except Exception:
+            pass

@@ -33,7 +33,7 @@ from typing import Any, Literal
 import numpy as np
 import zenoh
 
-from common.bus import open_session
+from common.bus import open_session, undeclare_all
 from common.codec import FrameError, decode, encode
 from common.config import TtaConfig
 from common.frames import Frame
@@ -396,17 +396,9 @@ class Runner:
 
     def shutdown(self) -> None:
         s = self.s
-        for d in reversed(self._declared):
-            try:
-                d.undeclare()
-            except Exception:
-                pass
+        undeclare_all(reversed(self._declared))
         self._declared.clear()
-        for p in s._publishers.values():
-            try:
-                p.undeclare()
-            except Exception:
-                pass
+        undeclare_all(s._publishers.values())
         try:
             s.close()
         except Exception as e:

@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from common.bus import undeclare_all
 from common.config import LaunchSettings, TtaConfig, ZenohSettings
 from common.graph import NODES, PIPELINE
 from common.keys import Keys
@@ -339,11 +340,7 @@ class Launcher:
             self.stopping = True
         t0 = time.monotonic()
         self._terminate([c for n, c in self.children.items() if n != ROUTER])
-        for d in reversed(self._declared):
-            try:
-                d.undeclare()
-            except Exception:
-                pass
+        undeclare_all(reversed(self._declared))
         self._declared.clear()
         if self.session is not None:
             self.session.close()

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import msgpack
 import zenoh
 
+from common.bus import undeclare_all
 from common.keys import PREFIX, check_robot
 from common.service import pack_origin
 from replay.recording import ReadReport, RecordedMessage, RecordingReader
@@ -144,11 +145,7 @@ class _Publishers:
             time.sleep(0.01)
 
     def close(self) -> None:
-        for x in self.listeners + list(self.pubs.values()):
-            try:
-                x.undeclare()
-            except Exception:
-                pass
+        undeclare_all(self.listeners + list(self.pubs.values()))
 
 
 def _wait_until(t: float, stop: threading.Event | None) -> None:

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 import zenoh
 
+from common.bus import undeclare_all
 from common.codec import FrameError, decode
 from replay.recording import RecordingWriter, parse_key_expr
 
@@ -157,11 +158,7 @@ class Recorder:
 
     def stop(self) -> RecordStats:
         """Stop subscribing, write what is queued, finish the file (summary, index); idempotent."""
-        for s in self._subs:
-            try:
-                s.undeclare()
-            except Exception:
-                pass
+        undeclare_all(self._subs)
         self._subs.clear()
         with self._cond:
             self._stopping = True
