@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_grid_store import apply_to_model
 
 from common.frames import MapUpdate
 from services.grid_publisher.grid import LAYERS, GridBuilder, GridSettings
@@ -114,12 +115,7 @@ def test_the_voxel_store_matches_a_dictionary_of_voxels_over_random_updates_and_
         full = seq == 25
         up = _update(rng, ijk, seq, 0.1, evicted=ev, full=full, hits_max=4)
         st.apply(up, min_hits=2)
-        if full:
-            ref = {}
-        for e in map(tuple, ev.tolist()):
-            ref.pop(e, None)
-        for r, key in enumerate(map(tuple, ijk.tolist())):
-            ref[key] = (float(up.density_max_kg_m2[r]), float(up.p_plants[r]), int(up.class_id[r]), int(up.hits[r]))
+        ref = apply_to_model({} if full else ref, up, ijk, ev)
         assert np.all(np.diff(st.keys) > 0)
         got = {tuple(v): (float(d), float(p), int(c), int(h)) for v, d, p, c, h in
                zip(st.ijk().tolist(), st.density_max, st.p_plants, st.class_id, st.hits, strict=True)}

@@ -21,6 +21,16 @@ def _update(rng, ijk, seq, evicted, full=False) -> MapUpdate:
                      full=full)
 
 
+def apply_to_model(ref: dict, up: MapUpdate, ijk: np.ndarray, evicted: np.ndarray) -> dict:
+    """The plain-dictionary model of a voxel store (the reference): evictions first, then the
+    update's voxels, the last repeat of a voxel winning. Returns ``ref``, updated in place."""
+    for e in map(tuple, evicted.tolist()):
+        ref.pop(e, None)
+    for r, key in enumerate(map(tuple, ijk.tolist())):
+        ref[key] = (float(up.density_max_kg_m2[r]), float(up.p_plants[r]), int(up.class_id[r]), int(up.hits[r]))
+    return ref
+
+
 def _contents(st: VoxelStore, slots: np.ndarray) -> dict:
     c = {f: st.col(f)[slots] for f in ("ijk_", "density_max", "p_plants", "class_id", "hits")}
     return {tuple(v): (float(d), float(p), int(k), int(h)) for v, d, p, k, h in
@@ -50,12 +60,7 @@ def test_the_buffered_store_equals_a_dictionary_over_random_updates_evictions_an
         up = _update(rng, ijk, seq, ev, full=full)
         before = {} if full else dict(ref)
         st.apply(up, min_hits=min_hits)
-        if full:
-            ref = {}
-        for e in map(tuple, ev.tolist()):
-            ref.pop(e, None)
-        for r, key in enumerate(map(tuple, ijk.tolist())):
-            ref[key] = (float(up.density_max_kg_m2[r]), float(up.p_plants[r]), int(up.class_id[r]), int(up.hits[r]))
+        ref = apply_to_model({} if full else ref, up, ijk, ev)
         seen = np.concatenate([seen, ijk])[-5000:]
         merged_states += st._n == st._m
         # read without merging: the live slots in key order
