@@ -6,6 +6,7 @@ the schema id, every array's dtype/shape/byte length/finiteness and the robot, a
 """
 from __future__ import annotations
 
+import struct
 from typing import Any, TypeVar
 
 import msgpack
@@ -40,12 +41,56 @@ def _plain(value: Any) -> Any:
     return value
 
 
+#: arrays of at least this many bytes are not copied into msgpack's buffer but joined in place
+_BIG = 16 * 1024
+_packb = msgpack.Packer(use_bin_type=True).pack  # autoreset: returns the bytes of one object
+
+
+def _map_header(n: int) -> bytes:
+    return bytes([0x80 | n]) if n < 16 else (struct.pack(">BH", 0xDE, n) if n < 65536 else struct.pack(">BI", 0xDF, n))
+
+
+def _bin_header(n: int) -> bytes:
+    return struct.pack(">BB", 0xC4, n) if n < 256 else (struct.pack(">BH", 0xC5, n) if n < 65536 else
+                                                          struct.pack(">BI", 0xC6, n))
+
+
+def _pack_parts(value: Any, parts: list) -> None:
+    """Append the msgpack encoding of a plain value to ``parts``: small items packed by msgpack, big
+    array buffers as (bin header, the buffer itself), so :func:`encode` copies each array once."""
+    if isinstance(value, dict):
+        if any(isinstance(v, dict) for v in value.values()):
+            parts.append(_map_header(len(value)))
+            for k, v in value.items():
+                parts.append(_packb(k))
+                _pack_parts(v, parts)
+            return
+        data = value.get("data")
+        if isinstance(data, memoryview) and data.nbytes >= _BIG:
+            parts.append(_map_header(len(value)))
+            for k, v in value.items():
+                parts.append(_packb(k))
+                if k == "data":
+                    parts.append(_bin_header(data.nbytes))
+                    parts.append(data.cast("B") if data.ndim != 1 or data.format != "B" else data)
+                else:
+                    parts.append(_packb(v))
+            return
+    parts.append(_packb(value))
+
+
 def encode(frame: Frame) -> bytes:
-    """Frame -> msgpack bytes (little-endian, C-order array bytes)."""
+    """Frame -> msgpack bytes (little-endian, C-order array bytes).
+
+    Byte for byte what ``msgpack.packb(body, use_bin_type=True)`` gives, but array bytes are copied
+    once (straight into the result) instead of into msgpack's buffer and again into the result.
+    """
     body = {"schema": frame.schema_id}
     for k in type(frame).model_fields:
         body[k] = _plain(getattr(frame, k))
-    return msgpack.packb(body, use_bin_type=True)
+    parts: list = []
+    _pack_parts(body, parts)
+    return b"".join(parts)
 
 
 def _field_of(err: dict) -> str:

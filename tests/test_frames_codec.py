@@ -252,3 +252,19 @@ def test_constructing_a_bad_frame_in_code_fails_with_a_readable_message():
         scan(points=np.zeros((10, 4)))
     with pytest.raises(ValueError, match="rotation"):
         F.Pose(robot="r1", seq=0, stamp_ns=0, frame_id="world", T_world_lidar=np.diag([2.0, 1, 1, 1]))
+
+
+def test_big_arrays_encode_byte_for_byte_as_msgpack_packb():
+    """encode() joins big array buffers in place instead of letting msgpack copy them: the bytes
+    must still be exactly msgpack's (any msgpack reader, any language, reads them)."""
+    rng = np.random.default_rng(3)
+    n = 46_000
+    big = scan(n, points=rng.normal(size=(n, 3)).astype(np.float32), intensity=rng.random(n, np.float32),
+               point_time_s=np.linspace(0, 0.1, n, dtype=np.float32), ring=rng.integers(0, 32, n).astype(np.uint16))
+    layers = {k: rng.random((400, 400), np.float32) for k in ("density_kg_m2", "known", "p_plants")}
+    grid = F.Grid(robot="r1", seq=2, stamp_ns=7, frame_id="world", origin_xy=np.array([-20.0, -20.0]),
+                  resolution_m=0.1, layers=layers, robot_xy_yaw=np.zeros(3))
+    for frame in (big, grid, scan(3)):
+        payload = encode(frame)
+        assert repack(raw_body(frame)) == payload
+        assert_same(decode(payload, type(frame)), frame)
