@@ -89,6 +89,7 @@ class InputCounters:
     queue_dropped: int = 0  # overflow of our bounded queue
     seq_gaps: int = 0  # frames missing between consecutive seq numbers (queue drops + transport losses)
     skipped: int = 0
+    first_seq: int = -1  # seq of the first frame received (a loss before it is no seq gap)
     last_seq: int = -1
 
     @property
@@ -178,7 +179,8 @@ class Service:
             "latency_ms_last": round(c.latency_ms_last, 3), "latency_ms_p95": round(_p95(c.latencies), 3),
             "e2e_ms_last": round(c.e2e_ms_last, 3), "e2e_ms_p95": round(_p95(c.e2e), 3),
             "uptime_s": round(time.time() - c.started, 1),
-            "inputs": {k: {"received": v.received, "rejected": v.rejected, "dropped": v.dropped, "skipped": v.skipped}
+            "inputs": {k: {"received": v.received, "rejected": v.rejected, "dropped": v.dropped, "skipped": v.skipped,
+                           "first_seq": v.first_seq, "last_seq": v.last_seq}
                        for k, v in c.per_input.items()},
             "extra": self.status_extra(),
         }
@@ -341,6 +343,8 @@ class Runner:
             return
         if spec.mode == "fifo" and ic.last_seq >= 0 and frame.seq > ic.last_seq + 1:
             ic.seq_gaps += frame.seq - ic.last_seq - 1
+        if ic.first_seq < 0:
+            ic.first_seq = frame.seq
         ic.last_seq = frame.seq
         t0 = time.perf_counter()
         s._origin_ns = origin_ns

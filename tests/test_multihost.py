@@ -239,7 +239,8 @@ def net():
         yield n
     finally:
         n.destroy()
-        shutil.rmtree(work, ignore_errors=True)
+        if not os.environ.get("TTA_KEEP_MULTIHOST"):  # set it to keep the logs of a failed run
+            shutil.rmtree(work, ignore_errors=True)
 
 
 def _up(net: Net, host: str, services: list[str], name: str, options: dict[str, dict] | None = None) -> NsProc:
