@@ -53,6 +53,28 @@ def wait_connected(session: zenoh.Session, timeout: float = 3.0) -> bool:
     return False
 
 
+def barrier(session: zenoh.Session, key_expr: str = "tta/*/status/*", timeout_s: float = 2.0) -> int:
+    """Block until everything this session has put so far has left it: a query sent after the puts
+    on the same links and priority lane (Zenoh keeps order per link and lane) is answered by every
+    queryable matching ``key_expr`` (the services' status queryables by default) only after they
+    have received those puts, and the query's final answer arrives only after the router has read
+    them. Returns the number of replies (0 is fine: nobody serves ``key_expr``).
+
+    Why: a process that puts and closes its session at once can lose its last frames. Measured
+    here: ``tta replay`` of a 1 s park recording over TLS through a router lost the last 1.3 MB
+    scan in about 1 run of 7 (the close resets the connection while the router still has the
+    scan's bytes unread)."""
+    n = 0
+    try:
+        for r in session.get(key_expr, target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
+                             timeout=timeout_s, priority=zenoh.Priority.DATA,
+                             congestion_control=zenoh.CongestionControl.BLOCK):
+            n += r.ok is not None
+    except Exception as e:  # session closing or closed: nothing left to wait for
+        log.debug("barrier_failed key=%s error=%r", key_expr, e)
+    return n
+
+
 def undeclare_all(entities) -> None:
     """Undeclare Zenoh entities (subscribers, queryables, publishers, tokens) in order; one that is
     already gone (session closed, undeclared twice) is skipped, so shutdown always finishes."""

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import msgpack
 import zenoh
 
-from common.bus import undeclare_all
+from common.bus import barrier, undeclare_all
 from common.keys import PREFIX, check_robot
 from common.service import pack_origin
 from replay.recording import ReadReport, RecordedMessage, RecordingReader
@@ -52,6 +52,7 @@ class PlayStats:
     complete: bool = True
     stopped_at: str | None = None
     stopped_early: bool = False  # stop event / Ctrl-C before the end
+    confirmed_by: int = 0  # services whose status queryable answered after the last frame (bus.barrier)
     report: ReadReport | None = None
 
     @property
@@ -60,7 +61,7 @@ class PlayStats:
 
     def summary_lines(self) -> list[str]:
         lines = [f"replay path={self.path} rate={self.rate} passes={self.passes} frames={self.total} "
-                 f"bytes={self.bytes_sent} duration_s={self.duration_s:.3f}"]
+                 f"bytes={self.bytes_sent} duration_s={self.duration_s:.3f} confirmed_by={self.confirmed_by}"]
         lines += [f"  sent key={k} frames={n}{' (no subscriber matched)' if k in self.no_subscriber else ''}"
                   for k, n in sorted(self.sent.items())]
         if not self.complete:
@@ -163,7 +164,7 @@ def _wait_until(t: float, stop: threading.Event | None) -> None:
 def play(session: zenoh.Session, path: str | os.PathLike, rate: Rate = 1.0, loop: bool = False,
          keys: Iterable[str] | None = None, progress: bool = True, robot: str | None = None,
          wait_matched_s: float = 1.0, block: bool | None = None, stop: threading.Event | None = None,
-         max_passes: int | None = None) -> PlayStats:
+         max_passes: int | None = None, barrier_s: float = 2.0) -> PlayStats:
     """Publish the recording at ``path`` on ``session``; returns :class:`PlayStats`.
 
     - ``rate``: 1.0 = recorded timing, 2.0 = twice as fast, ``"max"`` = as fast as possible
@@ -180,6 +181,9 @@ def play(session: zenoh.Session, path: str | os.PathLike, rate: Rate = 1.0, loop
       service stall the replay, it only delays a put while the transport is congested (the delay
       shows in ``late_ms_max``). ``block=False`` gives sensor-like DROP.
     - ``stop``: an event that ends the replay early (``stopped_early``).
+    - ``barrier_s``: after the last frame, wait up to this long until every tta service has
+      received it (:func:`common.bus.barrier`; ``confirmed_by`` counts the services that said so),
+      so the caller may close the session at once without losing the last frames.
     Raises FileNotFoundError / RecordingDamaged (ValueError) when the file is missing or no MCAP.
     """
     rate = parse_rate(rate)
@@ -244,6 +248,8 @@ def play(session: zenoh.Session, path: str | os.PathLike, rate: Rate = 1.0, loop
             if reader.report.messages == 0:
                 break
     finally:
+        if stats.total and barrier_s > 0:
+            stats.confirmed_by = barrier(session, timeout_s=barrier_s)
         stats.duration_s = time.monotonic() - t_start
         if bar is not None:
             bar.close()

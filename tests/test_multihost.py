@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -353,6 +354,8 @@ def test_pipeline_split_over_two_vehicle_hosts_serves_the_grid_to_the_remote_vie
                      "--keys", "tta/r1/lidar/**", "tta/r1/camera/**", "--mode", "client",
                      "--connect", net.endpoint("a"), "--zenoh-config", net.config("vehicle"), name="replay-a")
     assert replay.p.wait(60) == 0, replay.log()
+    confirmed = re.search(r"confirmed_by=(\d+)", replay.log())
+    assert confirmed and int(confirmed[1]) >= len(PIPELINE_A), f"the replay's end barrier: {replay.log()}"
     out, err = collector.communicate(timeout=60)
     assert collector.returncode == 0, err[-2000:]
     res = json.loads(out.strip().splitlines()[-1])

@@ -90,6 +90,22 @@ def test_record_replay_record_round_trip_gives_the_same_frames_byte_for_byte(spa
     assert "Traceback" not in rec_a.log() + rec_b.log() + rep.log()
 
 
+def test_replay_returns_only_when_the_services_have_every_frame(spawn, session, tmp_path):
+    """`tta replay` closes its session as soon as it is done; its end barrier (bus.barrier) must
+    have seen every frame received by the service before that, so nothing is lost at the end."""
+    from conftest import status_of, wait_service
+
+    f = tmp_path / "big.mcap"
+    write_file(f, [("tta/r1/lidar/scan", encode(scan(i, n=60_000))) for i in range(12)])  # 1.3 MB scans
+    spawn("run", "relay", "--opt", "input=tta/r1/lidar/scan", "--log-level", "ERROR")
+    wait_service(session, "relay")
+    rep = spawn("replay", str(f), "--rate", "max", "--wait", "15", "--no-progress")
+    assert rep.p.wait(60) == 0, rep.log()
+    assert "confirmed_by=1" in rep.log(), rep.log()  # the relay answered after the last scan
+    st = status_of(session, "relay")  # no waiting: the replay's exit already means delivered
+    assert st["inputs"]["in"]["received"] == 12 and st["inputs"]["in"]["last_seq"] == 11, st
+
+
 def test_sigterm_finishes_a_valid_indexed_recording(spawn, session, tmp_path):
     out = tmp_path / "s.mcap"
     rec = spawn("record", str(out), "--keys", "tta/r1/lidar/**")
