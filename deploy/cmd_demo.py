@@ -101,12 +101,13 @@ def compute_metrics(recording: Path, outputs: Path | None, robot: str = "r1") ->
         del labels, scans
     out["segmentation"] = seg.result() if seg.scans else {"iou": None, "f1": None, "reason": "no fusion/cloud output"}
     est = list(_frames(outputs, k.topic("odom_pose"))) if have else []
-    out["odometry"] = (M.odometry_drift(est, list(_frames(recording, k.topic("truth_pose")))) if est
+    truth_poses = list(_frames(recording, k.topic("truth_pose")))
+    out["odometry"] = (M.odometry_drift(est, truth_poses) if est
                        else {"drift_pct": None, "reason": "no odom/pose output"})
     grids = list(_frames(outputs, k.topic("grid"))) if have else []
     truth_grid = next(iter(_frames(recording, k.topic("truth_grid"))), None)
-    if grids and truth_grid is not None:
-        out["grid"] = {**M.grid_error(grids[-1], truth_grid), "grids": len(grids)}
+    if grids and truth_grid is not None:  # the grid is in the odometry's world frame: align it to the field's
+        out["grid"] = {**M.grid_error(grids[-1], truth_grid, M.frame_alignment(est, truth_poses)), "grids": len(grids)}
     else:
         out["grid"] = {"density_mae_kg_m2": None, "reason": "no grid output" if not grids else "no truth/grid"}
     scores = list(_frames(outputs, k.topic("paths_scores"))) if have else []

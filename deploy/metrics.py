@@ -121,27 +121,42 @@ def segmentation_scores(clouds: Iterable[DensityCloud], labels: dict[int, PointL
     return acc.result()
 
 
-def odometry_drift(estimated: Sequence[Pose], truth: Sequence[Pose]) -> dict:
-    """Drift (% of distance driven, end point) and ATE RMSE (m) after aligning the first common pose."""
+def _matched_poses(estimated: Sequence[Pose], truth: Sequence[Pose]) -> tuple[np.ndarray, np.ndarray]:
+    """(E, T): estimated and true T_world_lidar stacks (K, 4, 4) at the stamps both have, in order."""
     t_by_stamp = {p.stamp_ns: p.T_world_lidar for p in truth}
     pairs = [(p.T_world_lidar, t_by_stamp[p.stamp_ns]) for p in sorted(estimated, key=lambda p: p.stamp_ns)
              if p.stamp_ns in t_by_stamp]
-    if len(pairs) < 2:
-        return {"drift_pct": None, "poses": len(pairs), "reason": "fewer than two odometry poses matched truth stamps"}
-    E = np.stack([a for a, _ in pairs])
-    T = np.stack([b for _, b in pairs])
-    align = T[0] @ inv_T(E[0])
-    E_al = align @ E  # estimated poses in the truth's world frame
+    if not pairs:
+        return np.zeros((0, 4, 4)), np.zeros((0, 4, 4))
+    return np.stack([a for a, _ in pairs]), np.stack([b for _, b in pairs])
+
+
+def frame_alignment(estimated: Sequence[Pose], truth: Sequence[Pose]) -> np.ndarray | None:
+    """T_truthworld_estworld from the first pose both have (the odometry's world frame is where its
+    first scan was, the scenario's is the field's), or None without a common stamp."""
+    E, T = _matched_poses(estimated, truth)
+    return T[0] @ inv_T(E[0]) if len(E) else None
+
+
+def odometry_drift(estimated: Sequence[Pose], truth: Sequence[Pose]) -> dict:
+    """Drift (% of distance driven, end point) and ATE RMSE (m) after aligning the first common pose."""
+    E, T = _matched_poses(estimated, truth)
+    if len(E) < 2:
+        return {"drift_pct": None, "poses": len(E), "reason": "fewer than two odometry poses matched truth stamps"}
+    E_al = (T[0] @ inv_T(E[0])) @ E  # estimated poses in the truth's world frame
     err = np.linalg.norm(E_al[:, :3, 3] - T[:, :3, 3], axis=1)
     dist = float(np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1).sum())
     return {"drift_pct": round(100.0 * float(err[-1]) / dist, 3) if dist > 1e-6 else None,
             "ate_rmse_m": round(float(np.sqrt(np.mean(err ** 2))), 4), "final_error_m": round(float(err[-1]), 4),
-            "distance_m": round(dist, 3), "poses": len(pairs)}
+            "distance_m": round(dist, 3), "poses": len(E)}
 
 
-def grid_error(grid: Grid, truth: Grid) -> dict:
+def grid_error(grid: Grid, truth: Grid, T_truth_est: np.ndarray | None = None) -> dict:
     """MAE (kg/m²) of ``grid``'s density against ``truth`` on the cells ``grid`` observed, sampled at
-    each estimated cell's centre (world metres)."""
+    each estimated cell's centre (world metres). ``T_truth_est`` (4×4, :func:`frame_alignment`) maps
+    the estimate's world frame (the odometry's) into the truth's; a cell centre is taken at its
+    ``ground_z`` height (0 where the layer is missing or NaN) before the transform.
+    ``obstacle_recall``: the fraction of true obstacle cells (>= 1000 kg/m²) the grid calls >= 1000."""
     est = grid.layers.get("density_kg_m2")
     true = truth.layers.get("density_kg_m2")
     if est is None or true is None:
@@ -149,9 +164,14 @@ def grid_error(grid: Grid, truth: Grid) -> dict:
     rows, cols = est.shape
     cx = grid.origin_xy[0] + (np.arange(cols) + 0.5) * grid.resolution_m
     cy = grid.origin_xy[1] + (np.arange(rows) + 0.5) * grid.resolution_m
-    tc = np.floor((cx - truth.origin_xy[0]) / truth.resolution_m).astype(np.int64)
-    tr = np.floor((cy - truth.origin_xy[1]) / truth.resolution_m).astype(np.int64)
-    R, C = np.meshgrid(tr, tc, indexing="ij")
+    X, Y = np.meshgrid(cx, cy)  # (rows, cols): row = y, col = x
+    if T_truth_est is not None:
+        gz = grid.layers.get("ground_z")
+        Z = np.nan_to_num(gz.astype(np.float64), nan=0.0) if gz is not None else np.zeros_like(X)
+        P = np.stack([X, Y, Z], axis=-1) @ T_truth_est[:3, :3].T + T_truth_est[:3, 3]
+        X, Y = P[..., 0], P[..., 1]
+    C = np.floor((X - truth.origin_xy[0]) / truth.resolution_m).astype(np.int64)
+    R = np.floor((Y - truth.origin_xy[1]) / truth.resolution_m).astype(np.int64)
     inside = (R >= 0) & (R < true.shape[0]) & (C >= 0) & (C < true.shape[1])
     known = grid.layers.get("known")
     observed = inside & (known > 0.5 if known is not None else np.ones_like(inside))
@@ -162,7 +182,7 @@ def grid_error(grid: Grid, truth: Grid) -> dict:
     return {"density_mae_kg_m2": round(float(np.mean(np.abs(e - t))), 3),
             "density_median_ae_kg_m2": round(float(np.median(np.abs(e - t))), 3),
             "cells": int(observed.sum()), "observed_fraction": round(float(observed.sum() / est.size), 4),
-            "obstacle_recall": _recall(e >= 1000, t >= 1000)}
+            "obstacle_recall": _recall(e >= 1000, t >= 1000), "aligned": T_truth_est is not None}
 
 
 def _recall(pred: np.ndarray, truth: np.ndarray) -> float | None:

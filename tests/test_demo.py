@@ -127,6 +127,20 @@ def test_grid_error_compares_observed_cells_at_their_world_position():
     # 4 exact obstacle cells, 4 observed cells at 250 where the truth is 0, one at 20
     assert abs(g["density_mae_kg_m2"] - (4 * 250.0 + 20.0) / 9) < 1e-3
 
+    # the same estimate in an odometry world frame shifted by (-3, +2) m and turned 90°: once aligned
+    # with the transform from the first common pose, the same cells compare
+    from deploy.metrics import frame_alignment
+
+    T_te = frame_alignment([_pose(0, (0.0, 0.0), yaw=np.pi / 2)], [_pose(0, (0.0, 0.0), yaw=0.0)])
+    assert np.allclose(T_te[:2, :2], [[0, 1], [-1, 0]])  # truth <- est: a -90° turn
+    # est cell centre (x, y) maps to truth (y, -x): lay the grid out so that it lands on the obstacle
+    est_rot = np.rot90(est, k=-1)  # rows = y, cols = x in the estimate's frame
+    known_rot = np.rot90(known, k=-1)
+    g2 = grid_error(grid((-6.5, 4.5), est_rot, known_rot), grid((0.0, 0.0), truth), T_te)
+    assert g2["aligned"] and g2["cells"] == 9 and g2["obstacle_recall"] == 1.0
+    assert abs(g2["density_mae_kg_m2"] - g["density_mae_kg_m2"]) < 1e-3
+    assert grid_error(grid((-6.5, 4.5), est_rot, known_rot), grid((0.0, 0.0), truth))["cells"] == 0  # unaligned: off the field
+
 
 def test_pipeline_bench_retimes_frames_and_summarises_per_minute():
     import numpy as np
