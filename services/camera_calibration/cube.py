@@ -5,6 +5,13 @@ dark/flat/exposure normalisation; one ``cv2.remap`` per band that both interpola
 the superpixel centres and undistorts (maps from ``cv2.initUndistortRectifyMap`` with the
 profile's K kept as the cube's K); ``r = M [i; 1]`` per pixel; ``valid`` = inside the image,
 not saturated, not dark.
+
+CPU per frame (default 341×426×8 cube from the 1280×1024 park mosaic, one OpenCV thread, measured
+with time.process_time over the recorded park frames): 18 → 13 ms. The M product was a BLAS-free
+einsum (6.5–10 ms) and is now single-core matmuls on row blocks (1.5–2.4 ms, see ``_apply_M``); the
+normalisation no longer stacks a uint16 copy of the planes nor allocates float32 temporaries (4.4 →
+~2.5 ms). The 8 band remaps (~6 ms) are what remains: each band has its own sub-pixel shift, and
+folding the shift into a separate resample would change the values (two bilinear steps ≠ one).
 """
 from __future__ import annotations
 
@@ -14,7 +21,7 @@ import cv2
 import numpy as np
 
 from common.camera import CameraProfile
-from services.camera_calibration.demosaic import channel_maps, check_mosaic, split_planes
+from services.camera_calibration.demosaic import channel_maps, check_mosaic
 from services.camera_calibration.radiometry import exposure_factor, gain_maps
 
 
@@ -28,6 +35,8 @@ class CubeResult:
 
 class CubePipeline:
     """Precomputed maps for one profile; :meth:`process` turns a raw frame into a cube."""
+
+    MM_ROWS = 4096  # pixels per block of the M product (see _apply_M)
 
     def __init__(self, profile: CameraProfile):
         self.profile = profile
@@ -47,29 +56,59 @@ class CubePipeline:
         self.offset = M[:, B].astype(np.float32)
         self.K = K
         self.distortion = np.zeros(5)
+        self._norm = np.empty((B, h, w), np.float32)  # per-frame buffer of the normalised planes
+        self._gk, self._gk_for = self.gains, None
 
     def intensities(self, raw: np.ndarray, exposure_s: float, gain: float) -> tuple[np.ndarray, np.ndarray]:
-        """Undistorted, aligned band intensities (B, h, w) float32 (planar) and the raw saturation map (h, w)."""
+        """Undistorted, aligned band intensities (B, h, w) float32 (planar) and the raw saturation map (h, w).
+
+        The per-band arithmetic reads the strided channel views of ``raw`` directly into one float32
+        buffer (no stacked uint16 copy, no float32 temporaries; ``gains · k`` is kept for the last
+        exposure/gain): the same float32 operations in the same order as ``(DN − dark) · gains · k``."""
         p = self.profile
-        planes = split_planes(raw, p)[: self.B]
-        sat = (planes >= p.saturation_dn).any(axis=0)
-        k = np.float32(exposure_factor(exposure_s, gain, p))
-        norm = (planes.astype(np.float32) - self.dark) * (self.gains * k)
         h, w = self.shape
+        cells = raw[: 3 * h, : 3 * w].reshape(h, 3, w, 3)
+        views = [cells[:, dy, :, dx] if dy >= 0 else np.zeros((h, w), raw.dtype)
+                 for dy, dx in p.channel_offsets()[: self.B]]
+        sat = views[0] >= p.saturation_dn
+        for v in views[1:]:
+            sat |= v >= p.saturation_dn
+        k = np.float32(exposure_factor(exposure_s, gain, p))
+        if self._gk_for != k:
+            self._gk, self._gk_for = self.gains * k, k
+        norm = self._norm
+        for b, v in enumerate(views):
+            np.subtract(v, self.dark[b], out=norm[b], dtype=np.float32)
+        np.multiply(norm, self._gk, out=norm)
         out = np.empty((self.B, h, w), np.float32)
         for b in range(self.B):
-            out[b] = cv2.remap(norm[b], self.maps[b][0], self.maps[b][1], cv2.INTER_LINEAR,
-                                     borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            cv2.remap(norm[b], self.maps[b][0], self.maps[b][1], cv2.INTER_LINEAR, dst=out[b],
+                      borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         return out, sat
+
+    def _apply_M(self, i: np.ndarray) -> np.ndarray:
+        """``r = M [i; 1]`` of planar intensities (B, h, w) -> (h, w, B) float32.
+
+        One (h·w × B)·(B × B) product in row blocks of ``MM_ROWS``: each block is below OpenBLAS's
+        threading threshold, so it runs on one core (the whole product spawned BLAS threads that
+        contend with the other services: 25 ms CPU on 2 cores), and the blocks write the
+        interleaved result in place. Measured on the default 341×426×8 cube: 1.5 ms CPU vs 6.5–10 ms
+        for the BLAS-free ``einsum`` used before (same values)."""
+        B = self.B
+        h, w = self.shape
+        flat = i.reshape(B, h * w)
+        out = np.empty((h * w, B), np.float32)
+        n = self.MM_ROWS
+        for s in range(0, h * w, n):
+            np.matmul(flat[:, s:s + n].T, self.Mt, out=out[s:s + n])
+        out += self.offset
+        return out.reshape(h, w, B)
 
     def process(self, raw: np.ndarray, exposure_s: float, gain: float, bit_depth: int | None = None) -> CubeResult:
         check_mosaic(raw, self.profile, bit_depth)
         i, sat = self.intensities(raw, exposure_s, gain)
         h, w = self.shape
-        # einsum without BLAS: a (h·w × 8)·(8 × 8) product is memory-bound, and OpenBLAS threads
-        # contending on a loaded machine made the BLAS path 10× slower (measured)
-        r = np.einsum("chw,cb->hwb", i, self.Mt, optimize=False)
-        r += self.offset
+        r = self._apply_M(i)
         sat_u = cv2.remap(sat.view(np.uint8), self.centre_maps[0], self.centre_maps[1], cv2.INTER_LINEAR,
                           borderMode=cv2.BORDER_CONSTANT, borderValue=1)
         dark = (i < self.profile.dark_margin).all(axis=0)
