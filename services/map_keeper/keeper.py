@@ -210,10 +210,12 @@ class MapKeeper:
     def take_changes(self) -> tuple[VoxelView, np.ndarray]:
         """Voxels changed since the last call (current state) and keys evicted since then (minus
         those seen again)."""
-        changed = np.unique(np.concatenate(self._changed)) if self._changed else np.zeros(0, np.int64)
+        # one cloud per update (the default): its delta keys are already sorted and unique
+        changed = (self._changed[0] if len(self._changed) == 1 else np.unique(np.concatenate(self._changed))
+                   if self._changed else np.zeros(0, np.int64))
         evicted = np.unique(np.concatenate(self._evicted)) if self._evicted else np.zeros(0, np.int64)
         self._changed, self._evicted = [], []
-        view = self.map.lookup(changed)
+        view = self.map.lookup(changed, assume_unique=True)
         if len(evicted):
             live = np.searchsorted(self.map.keys, evicted)
             inside = live < len(self.map.keys)

@@ -11,6 +11,12 @@ after every n-th cloud, default 1), ``depth`` (FIFO depth).
 A cloud is counted ``processed`` by the runtime only after its delta is durable under ``fsync=always``
 (``extra.acknowledged`` counts durable clouds under every policy). Rejected clouds (unknown frame, no
 pose, NaN, > 10 km) are logged once each and counted; the map is untouched by them.
+
+CPU per cloud (park scenario, ~34 k points → ~20 k voxels per cloud, 360 k-voxel map; measured with
+time.process_time driving the service with recorded clouds): 16.8 → 12.4 ms. ``take_changes`` ran
+two hash-based ``np.unique`` passes over keys that are already a delta's sorted unique keys (4.3 ms
+per update); the rest is aggregation (~4.6 ms: sort + reduceat), the map insert (~3.5 ms) and the
+MapUpdate view/encode.
 """
 from __future__ import annotations
 

@@ -253,9 +253,12 @@ class VoxelMap:
         return removed
 
     # reads ------------------------------------------------------------------------------------
-    def lookup(self, keys: np.ndarray) -> VoxelView:
-        """The voxels among ``keys`` that are present, in key order."""
-        keys = np.unique(np.asarray(keys, np.int64))
+    def lookup(self, keys: np.ndarray, assume_unique: bool = False) -> VoxelView:
+        """The voxels among ``keys`` that are present, in key order (``assume_unique``: ``keys`` are
+        sorted and unique already, as a delta's — no second sort)."""
+        keys = np.asarray(keys, np.int64)
+        if not assume_unique:
+            keys = np.unique(keys)
         pos = np.searchsorted(self.keys, keys)
         inside = pos < len(self.keys)
         hit = np.zeros(len(keys), bool)
