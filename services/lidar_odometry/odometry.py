@@ -220,11 +220,13 @@ class LidarOdometry:
             return self._count_skip("duplicate", f"seq={seq} stamp_ns={stamp_ns}")
         if self._last_seq >= 0 and (seq < self._last_seq or stamp_ns < self._last_stamp_ns):
             return self._count_skip("out_of_order", f"seq={seq} after {self._last_seq}")
-        rng = np.linalg.norm(pts, axis=1)
-        keep = np.flatnonzero((rng > c.min_range_m) & (rng < c.max_range_m))
+        r2 = np.einsum("ij,ij->i", pts, pts)  # squared ranges: no sqrt, no (N, 3) temporary
+        in_range = (r2 > c.min_range_m**2) & (r2 < c.max_range_m**2)
+        keep = np.flatnonzero(in_range)
         if keep.size < c.min_points:
             return self._count_skip("too_few_points", f"{keep.size} in range < {c.min_points}")
-        pts, times = pts[keep], times[keep]
+        if keep.size < len(pts):  # a full in-range scan (the usual case) is not copied again
+            pts, times = pts[keep], times[keep]
         self._last_seq, self._last_stamp_ns = seq, stamp_ns
 
         t0_s = stamp_ns * 1e-9
@@ -252,7 +254,9 @@ class LidarOdometry:
         # re-express at the sweep start (stamp_ns): T_start = T_end · exp(−ξ·t_max); p_start = exp(ξ·t_max)·p_end
         T_back = se3_exp(self.twist * t_max) if t_max > 0 else np.eye(4)
         T_world_start = self.T_world_origin @ T_end_origin @ np.linalg.inv(T_back)
-        pts_start = deskewed_end @ T_back[:3, :3].T + T_back[:3, 3]
+        # einsum, not ``@``: a (N, 3)·(3, 3) matmul goes to multi-threaded OpenBLAS, whose worker then
+        # spins for ~0.1 s after the call, i.e. holds the second core through the next scan's ICP
+        pts_start = np.einsum("ij,nj->ni", T_back[:3, :3], deskewed_end) + T_back[:3, 3]
         deg = assess_degeneracy(sparse, c.degenerate_condition)
         self.counters.registered += 1
         self.counters.degenerate += int(deg.degenerate)
