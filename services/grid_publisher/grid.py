@@ -20,9 +20,19 @@ plane), ``max_height`` (m above ground of the highest kept voxel top; 0 for bare
 unknown), ``p_plants`` (of the densest voxel of the column: obstacle voxels, else ground voxels;
 NaN unknown), ``class`` (class id of that voxel, index into the map's ``class_names``; −1 unknown).
 Cell (r, c) covers x ∈ [x0 + c·res, +res), y ∈ [y0 + r·res, +res) (row = y, col = x).
+
+CPU per MapUpdate on the park run (10 s, seed 7, 360 k voxels, ~12.5 k cells recomputed per build;
+time.process_time driving the service with the recorded updates and poses): 42 → ~35 ms. The
+per-tile ground bands were ``np.median`` + ``np.percentile`` calls on ~75 tiles per update (7 ms):
+:func:`_band_from_sorted` reads them off the sorted heights with the same float64 arithmetic
+(checked bit-equal to numpy on 300 k random and voxel-lattice tie cases). What remains, per update:
+the column-range lookups of the recomputed cells (``range_slots``, ~3 ms), the pairs and the
+reduction (~3 ms), the store apply (~5 ms), the tiles' near-ground multisets (~4 ms, one
+insert/delete per touched tile) and the periodic ground refit, which scans every voxel (~4 ms avg).
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -850,14 +860,34 @@ def _multiset_update(near: tuple[np.ndarray, ...], h: np.ndarray, R: np.ndarray,
 
 
 def _band_of_sorted(hs: np.ndarray, voxel_size_m: float, s: GridSettings) -> float:
-    """The band of one tile from its near-ground pair heights — :func:`tile_bands`' formula."""
+    """The band of one tile from its near-ground pair heights (ascending) — :func:`tile_bands`' formula."""
     floor = 0.6 * voxel_size_m + 0.05
     cap = max(floor, s.max_ground_tol_m)
     if len(hs) < 20:
         return floor
-    centre = float(np.median(hs))
-    under = centre - hs[hs < centre]
-    spread = float(np.percentile(under, 95)) if len(under) else 0.0
+    return _band_from_sorted(hs, floor, cap)
+
+
+def _band_from_sorted(hs: np.ndarray, floor: float, cap: float) -> float:
+    """``clip(median + 95th percentile of (median − h) over h < median, floor, cap)`` of ascending
+    heights ``hs`` (≥ 1), read off the sorted array: the same float64 arithmetic as ``np.median`` and
+    ``np.percentile(…, 95)`` (linear method), without their partition and per-call overhead (~90 µs
+    per tile, ~75 tiles per MapUpdate on the park run: 7 ms of the grid build)."""
+    n = len(hs)
+    m = n // 2
+    centre = float(hs[m]) if n % 2 else (float(hs[m - 1]) + float(hs[m])) / 2.0
+    j = int(np.searchsorted(hs, centre, "left"))  # hs[:j] < centre; centre − hs[j-1-k] ascends with k
+    spread = 0.0
+    if j:
+        v = (j - 1) * 0.95
+        i0 = math.floor(v)
+        if v >= j - 1:
+            spread = centre - float(hs[0])
+        else:
+            a, b = centre - float(hs[j - 1 - i0]), centre - float(hs[j - 2 - i0])
+            g = v - i0
+            d = b - a
+            spread = a + d * g if g < 0.5 else b - d * (1 - g)
     return float(np.clip(centre + spread, floor, cap))
 
 
@@ -890,11 +920,7 @@ def tile_bands(h: np.ndarray, tkey: np.ndarray, voxel_size_m: float, s: GridSett
     for a, b in zip(starts, ends, strict=True):
         if b - a < 20:
             continue
-        layer = hs[a:b]
-        centre = float(np.median(layer))
-        under = centre - layer[layer < centre]
-        spread = float(np.percentile(under, 95)) if len(under) else 0.0
-        band[ks[a]] = float(np.clip(centre + spread, floor, cap))
+        band[ks[a]] = _band_from_sorted(np.sort(hs[a:b]), floor, cap)
     return uk, band, inv
 
 
