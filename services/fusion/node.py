@@ -14,6 +14,13 @@ Options (``--opt key=value`` or ``[services.fusion]``): ``metric`` (ndvi; any of
 density), ``zbuffer_cell_px`` (2), ``zbuffer_tol_m`` (0.3), ``zbuffer_tol_rel`` (0.05),
 ``index_width`` (0.2), ``blue_nm`` (surrogate blue band; default the shortest), ``threshold_alpha``
 (0.2), ``initial_threshold``, ``saturated_fraction`` (0.5), ``frame`` (lidar | world).
+
+CPU (park run, time.process_time driving the service with the recorded scans, cubes and RGB frames):
+~6 ms per scan, of which ~2 ms is decoding the scan and cube frames (common.codec) and ~2.5 ms the
+fusion itself (projection, z-buffer, sampling of ~2.7 k of ~34 k points). ``check_cube`` decided
+"dark frame" on a comparison over the whole 341×426×8 cube; it now decides on the 1/16 sub-sample it
+already takes for saturation and scans the full cube only when that finds nothing positive (1.0 →
+0.6 ms per cube, same verdicts).
 """
 from __future__ import annotations
 
@@ -54,10 +61,12 @@ def check_cube(cube: SpectralCube, saturated_fraction: float = 0.5) -> None:
         raise FrameError(CUBE, "valid", "no valid pixel (dark or saturated frame)")
     refl = cube.reflectance
     with np.errstate(invalid="ignore"):
-        if not np.any(refl > 0):  # NaN compares False: an all-NaN cube is dark too
-            raise FrameError(CUBE, "reflectance", "all-zero (or non-finite) reflectance: dark frame")
         # saturation on every 4th pixel of every 4th row: a frame-level decision, no full-size copy
         sub, vsub = refl[::4, ::4], cube.valid[::4, ::4]
+        # NaN compares False: an all-NaN cube is dark too; the full cube is only scanned when the
+        # sub-sample has no positive value (a normal frame decides on 1/16 of it)
+        if not np.any(sub > 0) and not np.any(refl > 0):
+            raise FrameError(CUBE, "reflectance", "all-zero (or non-finite) reflectance: dark frame")
         sat = float(np.mean(sub[vsub] >= 1.5)) if vsub.any() else 0.0
     if sat > saturated_fraction:
         raise FrameError(CUBE, "reflectance", f"{sat:.0%} of valid pixels saturated (reflectance ≥ 1.5)")
