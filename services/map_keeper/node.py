@@ -15,7 +15,11 @@ pose, NaN, > 10 km) are logged once each and counted; the map is untouched by th
 CPU per cloud (park scenario, ~34 k points → ~20 k voxels per cloud, 360 k-voxel map; measured with
 time.process_time driving the service with recorded clouds): 16.8 → 12.4 ms. ``take_changes`` ran
 two hash-based ``np.unique`` passes over keys that are already a delta's sorted unique keys (4.3 ms
-per update); the rest is aggregation (~4.6 ms: sort + reduceat), the map insert (~3.5 ms) and the
+per update). :func:`~services.map_keeper.voxels.aggregate` reduced the spectral columns (Plants
+probability, the (N, C) class probabilities) over every point although only the ~8 % with a spectrum
+contribute; it now reduces those points only (8.2 → 3.4 ms per cloud, interleaved timing; the
+counts and Plants sums are bit-identical, the float32 class sums equal to the ulp: numpy's 2-D
+reduceat sums in a blocked order). The rest is the map insert (~3.5 ms), check (~1 ms) and the
 MapUpdate view/encode.
 """
 from __future__ import annotations

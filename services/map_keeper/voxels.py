@@ -98,15 +98,25 @@ def aggregate(points_world: np.ndarray, density_kg_m2: np.ndarray, p_plants: np.
     count = np.diff(np.append(starts, len(ks))).astype(np.uint32)
     d = np.asarray(density_kg_m2, np.float32)[order]
     sem = np.asarray(has_spectrum, bool)[order]
-    n_sem = np.add.reduceat(sem.astype(np.uint32), starts).astype(np.uint32)
-    psum = np.add.reduceat(np.where(sem, np.asarray(p_plants, np.float64)[order], 0.0), starts)
+    # the spectral sums over the points with a spectrum only (typically < 10 % of a scan): a point
+    # without one adds exact zeros, so skipping it gives the same sums, in the same order
+    M, C = len(starts), class_prob.shape[1]
+    si = np.flatnonzero(sem)
+    n_sem = np.zeros(M, np.uint32)
+    psum = np.zeros(M)
+    class_sum = np.zeros((M, C), np.float32)
+    if len(si):
+        grp = np.cumsum(np.r_[True, ks[1:] != ks[:-1]])[si] - 1  # voxel of each point with a spectrum
+        first = np.flatnonzero(np.r_[True, grp[1:] != grp[:-1]])
+        g = grp[first]
+        n_sem[g] = np.diff(np.append(first, len(si)))
+        psum[g] = np.add.reduceat(np.asarray(p_plants, np.float64)[order[si]], first)
+        class_sum[g] = np.add.reduceat(np.asarray(class_prob, np.float32)[order[si]], first, axis=0)
     p_obs = np.clip(psum / np.maximum(n_sem, 1), p_lo, p_hi)
     logit_obs = np.where(n_sem > 0, logit(p_obs), 0.0).astype(np.float32)
-    cp = np.asarray(class_prob, np.float32)[order] * sem[:, None]
     return VoxelDelta(keys=ks[starts], count=count, dmax=np.maximum.reduceat(d, starts).astype(np.float32),
                       dsum=np.add.reduceat(d.astype(np.float64), starts).astype(np.float32), n_sem=n_sem,
-                      logit_obs=logit_obs, class_sum=np.add.reduceat(cp, starts, axis=0).astype(np.float32),
-                      stamp_ns=int(stamp_ns))
+                      logit_obs=logit_obs, class_sum=class_sum, stamp_ns=int(stamp_ns))
 
 
 @dataclass
