@@ -74,8 +74,26 @@ def _overview() -> str:
     return "\n".join(lines)
 
 
+#: environment defaults for a service process (``tta run``), set before numpy loads; a variable
+#: already set wins. One BLAS thread: the pipeline's parallelism is its processes, and OpenBLAS's
+#: worker spins ~0.1 s after every multi-threaded call, so on the 2-core vehicle computer a (N,3)x(3,3)
+#: matmul in one service held the core another service (KISS-ICP) needed next (measured: 64k-point
+#: odometry 115 -> 70 ms CPU per scan once that matmul stayed on one thread).
+SERVICE_ENV_DEFAULTS = {"OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def apply_service_env(verb: str, environ: dict | None = None) -> None:
+    """Set :data:`SERVICE_ENV_DEFAULTS` for ``tta run`` (not overriding what the user set)."""
+    env = os.environ if environ is None else environ
+    if verb == "run":
+        for k, v in SERVICE_ENV_DEFAULTS.items():
+            env.setdefault(k, v)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
+    if argv:
+        apply_service_env(argv[0])
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(_overview())
         return 0

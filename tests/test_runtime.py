@@ -81,3 +81,24 @@ def test_slow_fifo_consumer_counts_drops_instead_of_growing_without_bound(spawn,
     assert st, status_of(session, "relay")
     assert st["dropped"] > 0 and st["processed"] >= 4 and st["processed"] + st["dropped"] == 60, st
     assert "reason=queue_full" in proc.log()
+
+
+def test_service_processes_default_to_one_blas_thread_unless_the_user_says_otherwise():
+    import subprocess
+    import sys
+
+    from common.cli import apply_service_env
+
+    env: dict = {}
+    apply_service_env("run", env)
+    assert env["OPENBLAS_NUM_THREADS"] == "1"
+    env = {"OPENBLAS_NUM_THREADS": "2"}
+    apply_service_env("run", env)
+    assert env["OPENBLAS_NUM_THREADS"] == "2"  # the user's choice wins
+    env = {}
+    apply_service_env("bench", env)
+    assert env == {}  # only service processes
+    # the default only works if numpy is not loaded before the verb is known
+    r = subprocess.run([sys.executable, "-c", "import sys, common.cli; print('numpy' in sys.modules)"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.stdout.strip() == "False", r.stdout + r.stderr
