@@ -99,8 +99,8 @@ class OdometryConfig:
       the dense sweeps (enclosed 20 / 8 / 6 / 5 / 4 / 3: 10.2 / 3.5 / 2.4 / 2.0 / 1.6 / 1.5 %) and the
       Ouster pairs (8: 0.8 / 2.2 cm, 5: 0.7 / 2.0 cm), while the park drift has its minimum near 5
       (8: 0.81 %, 5: 0.77 %, 4: 0.92 %, 3: 0.87 %); fewer candidates per neighbour search, too.
-    - ``max_num_threads`` 0 (= all cores for KISS-ICP's TBB loops): with both cores free the
-      registration is ~2× faster than with 1; a busy machine narrows that.
+    - ``max_num_threads`` 0 (= all cores for KISS-ICP's TBB loops): enclosed 25.9 Hz against 16.8 Hz
+      with 1 thread at the same CPU time per scan (61 ms); a busy machine narrows that.
 
     ``voxel_size_m=None`` = max range / 100.
     ``max_speed_m_s`` / ``max_rate_rad_s`` bound a plausible motion (a jump beyond them resets);
