@@ -96,3 +96,25 @@ def test_the_buffered_store_equals_a_dictionary_over_random_updates_evictions_an
                    zip(st.ijk().tolist(), st.density_max, st.p_plants, st.class_id, st.hits, strict=True)}
             assert got == ref
     assert merged_states < 100  # the buffer was really in use most of the time
+
+
+def test_the_voxels_of_a_few_ground_tiles_are_found_by_key_ranges_exactly():
+    """GridBuilder._tile_ijk (key-range lookup, for refitting a few tiles) holds every voxel whose
+    centre lies in the tiles, in key order, as a filter over the whole map does."""
+    from services.grid_publisher.grid import GridBuilder, GridSettings, _lowest_of_sorted
+    from services.grid_publisher.ground import GroundSettings
+
+    rng = np.random.default_rng(5)
+    b = GridBuilder(GridSettings(ground=GroundSettings(tile_m=1.3)))  # tile edges off the voxel lattice
+    ijk = rng.integers(-60, 60, (20000, 3))
+    b.apply(_update(rng, ijk, 1, np.zeros((0, 3))))
+    b.apply(_update(rng, rng.integers(-70, 70, (500, 3)), 2, ijk[:300]))  # a side buffer and dead slots
+    every = b.store.col("ijk_")[b.store.key_order()]
+    tx, ty = b.ground.tile_of((every[:, 0] + 0.5) * 0.1, (every[:, 1] + 0.5) * 0.1)
+    for tiles in ({(0, 0)}, {(-5, 3), (-5, 4), (2, -1)}, {(x, y) for x in range(-6, 6) for y in (-1, 0)}):
+        got = b._tile_ijk(tiles)
+        gx, gy = b.ground.tile_of((got[:, 0] + 0.5) * 0.1, (got[:, 1] + 0.5) * 0.1)
+        mine = np.array([(x, y) in tiles for x, y in zip(gx.tolist(), gy.tolist(), strict=True)], bool)
+        want = np.array([(x, y) in tiles for x, y in zip(tx.tolist(), ty.tolist(), strict=True)], bool)
+        np.testing.assert_array_equal(got[mine], every[want])  # same voxels, same (key) order
+        assert len(_lowest_of_sorted(got[mine])) == len(_lowest_of_sorted(every[want]))

@@ -407,7 +407,7 @@ class GridBuilder:
         if not self._all_dirty and now - self._last_refit < self.s.ground_refit_s:
             new_tiles = {t for t in (self._dirty or ()) if t not in self.ground.level}
             if new_tiles:  # tiles never seen get a plane at once; the others wait for the period
-                self._refit_tiles(all_ijk(), new_tiles)
+                self._refit_tiles(self._tile_ijk(new_tiles), new_tiles)
                 self._dirty -= new_tiles
             return
         self._last_refit = now
@@ -416,9 +416,39 @@ class GridBuilder:
             low = ijk[_lowest_of_sorted(ijk)]
             self.ground.refit((low + 0.5) * vs, None)
         elif self._dirty:
-            self._refit_tiles(all_ijk(), set(self._dirty))
+            self._refit_tiles(self._tile_ijk(self._dirty), set(self._dirty))
         self._all_dirty = False
         self._dirty = set()
+
+    def _tile_ijk(self, tiles: set[tuple[int, int]]) -> np.ndarray:
+        """The voxels (ijk, key order) whose centres lie in ``tiles``, found by key ranges — one
+        (i, j0..j1) run per voxel row i of each tile — so a refit of a few tiles costs O(their
+        voxels · log map), not O(map). (In the 10 Hz pipeline the O(map) gather of every voxel for
+        each refit was ~37 % of the grid publisher's CPU, py-spy.) Voxels of neighbouring tiles that
+        a row run takes along are filtered out in :meth:`_refit_tiles`."""
+        vs = self.store.voxel_size_m
+        t = self.ground.s.tile_m
+        rows: dict[int, list[tuple[int, int]]] = {}
+        for tx, ty in tiles:  # voxel index ranges whose centres (i + 0.5)·vs can fall in the tile
+            i0, i1 = math.floor(tx * t / vs) - 1, math.ceil((tx + 1) * t / vs) + 1
+            j0, j1 = math.floor(ty * t / vs) - 1, math.ceil((ty + 1) * t / vs) + 1
+            for i in range(i0, i1 + 1):
+                rows.setdefault(i, []).append((j0, j1))
+        lo, hi = [], []
+        for i in sorted(rows):
+            spans = sorted(rows[i])
+            a, b = spans[0]
+            for c, d in spans[1:]:  # merge overlapping spans: the ranges must be disjoint and sorted
+                if c <= b + 1:
+                    b = max(b, d)
+                else:
+                    lo.append((i, a)), hi.append((i, b))
+                    a, b = c, d
+            lo.append((i, a)), hi.append((i, b))
+        lo_a, hi_a = np.array(lo, np.int64), np.array(hi, np.int64)
+        k_lo = pack_ijk(np.column_stack([lo_a, np.full(len(lo_a), -_LIM)]))
+        k_hi = pack_ijk(np.column_stack([hi_a, np.full(len(hi_a), _LIM - 1)]))
+        return self.store.col("ijk_")[self.store.range_slots(k_lo, k_hi)]
 
     def _refit_tiles(self, ijk: np.ndarray, tiles: set[tuple[int, int]]) -> None:
         vs = self.store.voxel_size_m
