@@ -106,6 +106,7 @@ class Counters:
     skipped: int = 0
     published: int = 0
     errors: int = 0
+    pending: int = 0  # frames accepted and not yet handled (queued or being handled)
     latency_ms_last: float = 0.0
     e2e_ms_last: float = 0.0
     started: float = field(default_factory=time.time)
@@ -175,7 +176,7 @@ class Service:
         return {
             "service": self.name, "robot": self.cfg.robot,
             "received": c.received, "processed": c.processed, "rejected": c.rejected, "dropped": c.dropped,
-            "skipped": c.skipped, "published": c.published, "errors": c.errors,
+            "skipped": c.skipped, "published": c.published, "errors": c.errors, "pending": c.pending,
             "latency_ms_last": round(c.latency_ms_last, 3), "latency_ms_p95": round(_p95(c.latencies), 3),
             "e2e_ms_last": round(c.e2e_ms_last, 3), "e2e_ms_p95": round(_p95(c.e2e), 3),
             "uptime_s": round(time.time() - c.started, 1),
@@ -209,6 +210,7 @@ class _Inbox:
                     q.clear()
                     ic.skipped += 1
                     self.s.counters.skipped += 1
+                    self.s.counters.pending -= 1  # the replaced frame will never be handled
             else:
                 while len(q) >= spec.depth and spec.overflow == "block" and not self.stopping:
                     self.cond.wait(0.1)
@@ -219,7 +221,13 @@ class _Inbox:
                                            self.s.name, name, spec.depth, ic.queue_dropped)
                     return
             q.append((payload, origin_ns))
+            self.s.counters.pending += 1
             self.cond.notify_all()
+
+    def done(self) -> None:
+        """One popped frame has been handled."""
+        with self.cond:
+            self.s.counters.pending -= 1
 
     def pop(self, timeout: float) -> tuple[str, bytes, int] | None:
         with self.cond:
@@ -377,7 +385,10 @@ class Runner:
             timeout = 0.1 if period is None else max(0.0, min(0.1, next_tick - time.monotonic()))
             item = self.inbox.pop(timeout)
             if item is not None:
-                self.handle(*item)
+                try:
+                    self.handle(*item)
+                finally:
+                    self.inbox.done()
             if period is not None and time.monotonic() >= next_tick:
                 next_tick += period
                 if next_tick < time.monotonic():

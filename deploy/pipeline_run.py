@@ -154,6 +154,12 @@ class _Sampler(threading.Thread):
                     procs.pop(pid, None)
 
 
+def all_idle(session, keys: Keys, names: list[str]) -> bool:
+    """True when every service in ``names`` answers its status with nothing pending."""
+    st = service_statuses(session, keys, names, timeout_s=2.0)
+    return len(st) == len(names) and all(s.get("pending", 0) == 0 for s in st.values())
+
+
 def service_statuses(session, keys: Keys, names: list[str], timeout_s: float = 5.0) -> dict[str, dict]:
     """service -> its status reply, asking each ``status/<service>`` queryable by name (a wildcard
     query can be answered by only some queryables); retried until each answers or the timeout."""
@@ -236,10 +242,14 @@ def run_pipeline(recording: str | Path, out_dir: str | Path, *, endpoint: str, r
         if timer is not None:
             timer.cancel()
         result.replay_s = time.monotonic() - t_play
-        # drain: until no scan-driven output for drain_idle_s (or the timeout); the grid and the scores
-        # are also published on a timer, so they never fall silent — give them one more second
+        # drain: until no scan-driven output for drain_idle_s and no service has a frame pending
+        # (status ``pending``: e.g. the path scorer's first grid waits while a fresh checkout compiles
+        # its kernel, seconds), or the timeout; the grid and the scores are also published on a
+        # timer, so they never fall silent — give them one more second
         t_drain = time.monotonic()
-        while time.monotonic() - t_drain < drain_timeout_s and time.monotonic() - latency.last_t < drain_idle_s:
+        while time.monotonic() - t_drain < drain_timeout_s:
+            if time.monotonic() - latency.last_t >= drain_idle_s and all_idle(session, keys, launcher.services):
+                break
             time.sleep(0.1)
         time.sleep(1.0)
         result.drain_s = time.monotonic() - t_drain

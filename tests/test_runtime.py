@@ -81,6 +81,22 @@ def test_slow_fifo_consumer_counts_drops_instead_of_growing_without_bound(spawn,
     assert st, status_of(session, "relay")
     assert st["dropped"] > 0 and st["processed"] >= 4 and st["processed"] + st["dropped"] == 60, st
     assert "reason=queue_full" in proc.log()
+    assert st["pending"] == 0, st  # every accepted frame handled
+
+
+def test_status_pending_counts_accepted_frames_not_yet_handled(spawn, session):
+    """``pending`` (queued + in hand) is what a drain waits on: > 0 while a slow service works
+    through its queue, 0 once every accepted frame is handled; latest-mode replacements leave it."""
+    spawn("run", "relay", "--opt", "depth=100", "--opt", "work_ms=100")
+    wait_service(session, "relay")
+    pub = session.declare_publisher("tta/r1/relay/in", congestion_control=zenoh.CongestionControl.BLOCK)
+    for i in range(10):
+        pub.put(encode(scan(i, n=50)))
+    busy = wait_for(lambda: (s := status_of(session, "relay")) and s["received"] == 10 and s, 10)
+    # the frame in hand still counts as pending for a moment after ``processed`` went up
+    assert busy and busy["pending"] - (10 - busy["processed"]) in (0, 1) and busy["pending"] > 0, busy
+    done = wait_for(lambda: (s := status_of(session, "relay")) and s["processed"] == 10 and s, 20)
+    assert done and done["pending"] == 0, done
 
 
 def test_service_processes_default_to_one_blas_thread_unless_the_user_says_otherwise():
