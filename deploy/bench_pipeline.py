@@ -156,11 +156,14 @@ def main(args: argparse.Namespace) -> int:
         s.bind(("127.0.0.1", 0))
         endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
     services = [s.strip() for s in args.services.split(",") if s.strip()] if args.services else None
+    from common.cli import config_from_args
+
+    options = config_from_args(args).services  # [services.<name>] of --config: options per service
     print(f"bench pipeline: {recording} looped for {seconds:.0f} s at {args.rate:g} Hz; logs in {args.out}/logs",
           flush=True)
     try:
         r = run_pipeline(recording, args.out, endpoint=endpoint, services=services, sample_period_s=args.sample,
-                         progress=False, feed=feeder, drain_idle_s=3.0)
+                         progress=False, feed=feeder, drain_idle_s=3.0, service_options=options)
     except RuntimeError as e:  # router or services did not come up
         log.error("%s", e)
         return 1
@@ -180,7 +183,7 @@ def main(args: argparse.Namespace) -> int:
                        "rss_mb_max": max(rss) if rss else None, "samples": samples if args.soak else samples[::5]}
     lat = r.latency_by_stamp_ms.get(last, [])
     result = {
-        "rate_hz": args.rate, "seconds": seconds, "recording": str(recording), "passes": r.play.passes,
+        "service_options": options, "rate_hz": args.rate, "seconds": seconds, "recording": str(recording), "passes": r.play.passes,
         "services": r.services, "missing": r.missing,
         "scans_in": scans_in, "scores_out": r.counts.get("paths_scores", 0),
         "last_stage": last, "last_stage_out": r.counts.get(last, 0) if last else 0,
