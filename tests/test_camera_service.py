@@ -54,8 +54,9 @@ def test_service_turns_raw_frames_into_cubes_and_rejects_bad_ones(spawn, session
         return st.get("processed", 0) + st.get("rejected", 0)
 
     # the raw input is latest-only: send one frame at a time so none is skipped
+    last = good[2].model_copy(update={"seq": 20})  # raw frames 2..19 never came (or were skipped)
     for n, payload in enumerate([encode(f) for f in (good[0], bad_size, bad_depth, zero, sat, other, good[1])]
-                                + [b"\x93 not a frame", encode(good[2])]):
+                                + [b"\x93 not a frame", encode(last)]):
         pub.put(payload)
         assert wait_for(lambda n=n: handled() == n + 1, 10), proc.log()
     assert wait_for(lambda: len(cubes) == 3, 15), f"{len(cubes)} cubes\n{proc.log()}"
@@ -65,7 +66,8 @@ def test_service_turns_raw_frames_into_cubes_and_rejects_bad_ones(spawn, session
     assert st["extra"]["rejected_by_reason"] == {"format": 2, "all_zero": 1, "saturated": 1, "camera": 1}, st
     cube = decode(cubes[-1], SpectralCube)
     h, w = prof.grid_shape
-    assert cube.reflectance.shape == (h, w, 8) and cube.valid.shape == (h, w) and cube.raw_seq == 2
+    assert cube.reflectance.shape == (h, w, 8) and cube.valid.shape == (h, w) and cube.raw_seq == 20
+    assert [decode(c, SpectralCube).seq for c in cubes] == [0, 1, 2]  # cubes count on: no false gaps downstream
     np.testing.assert_allclose(cube.wavelengths_nm, prof.centres_nm())
     np.testing.assert_allclose(cube.K, prof.K_array())
     np.testing.assert_allclose(cube.T_cam_lidar, prof.T_array())

@@ -38,6 +38,7 @@ class CameraCalibration(Service):
         self.pipe = CubePipeline(self.profile)
         self.reasons: collections.Counter = collections.Counter()
         self.last = {"valid_fraction": 0.0, "saturated_fraction": 0.0}
+        self.cubes_out = 0
 
     def setup(self) -> None:
         p = self.profile
@@ -67,11 +68,15 @@ class CameraCalibration(Service):
                                    f"(limit {100 * self.max_saturated:.0f}%): lower the exposure or gain", "saturated")
         self.last = {"valid_fraction": round(float(res.valid.mean()), 4),
                      "saturated_fraction": round(res.saturated_fraction, 4)}
+        # the cube's seq counts cubes (consecutive), raw_seq names the raw frame: the raw input is
+        # latest-only, so raw frames replaced while busy would otherwise read as losses (seq gaps)
+        # on the fusion's lossless cube input
         self.publish("cube", SpectralCube(
-            robot=frame.robot, seq=frame.seq, stamp_ns=frame.stamp_ns, frame_id="camera",
+            robot=frame.robot, seq=self.cubes_out, stamp_ns=frame.stamp_ns, frame_id="camera",
             reflectance=res.reflectance, wavelengths_nm=p.centres_nm(), fwhm_nm=p.fwhm_array(), valid=res.valid,
             K=self.pipe.K, distortion=self.pipe.distortion, T_cam_lidar=p.T_array(), camera=p.camera,
             raw_seq=frame.seq))
+        self.cubes_out += 1
 
     def status_extra(self) -> dict:
         return {"profile": str(self.profile_path or "default"), "rejected_by_reason": dict(self.reasons), **self.last}
