@@ -33,10 +33,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--recording", default=None, help="MCAP with lidar/scan and truth/pose (tta sim --scenario park)")
     p.add_argument("--ouster", action="store_true", help="also run the real Ouster OS1-128 frames")
     p.add_argument("--robot", dest="bench_robot", default="r1")
-    p.add_argument("--max-range", type=float, default=100.0, help="metres")
-    p.add_argument("--voxel", type=float, default=OdometryConfig.voxel_size_m,
-                   help="KISS-ICP voxel size, metres (0 = KISS-ICP's max range / 100)")
-    p.add_argument("--iterations", type=int, default=OdometryConfig.max_num_iterations, help="ICP iteration cap")
+    p.add_argument("--max-range", type=float, default=None, help=f"metres (default {OdometryConfig.max_range_m})")
+    p.add_argument("--voxel", type=float, default=None,
+                   help=f"KISS-ICP voxel size, metres (0 = KISS-ICP's max range / 100; default {OdometryConfig.voxel_size_m})")
+    p.add_argument("--iterations", type=int, default=None,
+                   help=f"ICP iteration cap (default {OdometryConfig.max_num_iterations})")
     p.add_argument("--no-deskew", action="store_true")
     p.add_argument("--initial-threshold", type=float, default=None, help="KISS-ICP initial sigma, metres")
     p.add_argument("--threads", type=int, default=None, help="KISS-ICP threads (0 = all)")
@@ -96,14 +97,25 @@ def relative_drift(gt: np.ndarray, est: np.ndarray, lengths_m: list[float]) -> t
 # --- runs ---------------------------------------------------------------------------------------
 
 
+def _options(args) -> dict:
+    """The service's options as ``tta run lidar_odometry`` would get them (``--config``'s
+    ``[services.lidar_odometry]``), overridden by this bench's flags where given."""
+    from common.cli import config_from_args
+
+    o = config_from_args(args).service_options("lidar_odometry")
+    for flag, key in (("max_range", "max_range_m"), ("iterations", "max_num_iterations"),
+                      ("initial_threshold", "initial_threshold_m"), ("threads", "max_num_threads")):
+        if getattr(args, flag) is not None:
+            o[key] = getattr(args, flag)
+    if args.voxel is not None:
+        o["voxel_size_m"] = args.voxel or None
+    if args.no_deskew:
+        o["deskew"] = False
+    return o
+
+
 def _config(args) -> OdometryConfig:
-    extra = {}
-    if args.initial_threshold is not None:
-        extra["initial_threshold_m"] = args.initial_threshold
-    if args.threads is not None:
-        extra["max_num_threads"] = args.threads
-    return OdometryConfig(max_range_m=args.max_range, voxel_size_m=args.voxel or None, deskew=not args.no_deskew,
-                          max_num_iterations=args.iterations, **extra)
+    return OdometryConfig.from_options(_options(args))
 
 
 def run_recording(args) -> dict:
@@ -232,8 +244,7 @@ def run_ouster(args) -> dict:
         raise FileNotFoundError(f"{OUSTER}: Ouster frames or poses missing")
     gt = np.loadtxt(poses_f).reshape(-1, 3, 4)
     gt = np.concatenate([gt, np.tile([[[0, 0, 0, 1.0]]], (len(gt), 1, 1))], axis=1)
-    odo = LidarOdometry(OdometryConfig(max_range_m=args.max_range, voxel_size_m=args.voxel or None, deskew=False,
-                                       max_num_iterations=args.iterations, min_points=100))
+    odo = LidarOdometry(OdometryConfig.from_options({**_options(args), "deskew": False, "min_points": 100}))
     est, times = [], []
     for k, f in enumerate(files):
         pts = np.load(f)
