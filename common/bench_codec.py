@@ -87,7 +87,7 @@ def _subscriber(endpoint: str, n: int, no_shm: bool) -> None:
     if no_shm:
         cfg.insert_json5("transport/shared_memory/enabled", "false")
     s = zenoh.open(cfg)
-    lat: dict[str, list[float]] = {"raw": [], "codec": []}
+    lat: dict[str, list[float]] = {"raw": [], "codec": [], "decode_us": []}
     done = threading.Event()
 
     def cb(sample):
@@ -95,7 +95,9 @@ def _subscriber(endpoint: str, n: int, no_shm: bool) -> None:
         att = sample.attachment.to_bytes()
         codec = att[8:9] == b"c"
         if codec:
+            t0 = time.perf_counter()
             decode(data)
+            lat["decode_us"].append((time.perf_counter() - t0) * 1e6)
         lat["codec" if codec else "raw"].append((time.time_ns() - unpack_origin(sample.attachment)) / 1e6)
         if len(lat["raw"]) + len(lat["codec"]) >= n:
             done.set()
@@ -139,10 +141,16 @@ def measure_latency(messages: int, hz: float, no_shm: bool, points: int = 46_000
             frame = lidar_scan(points)  # 46 000 points ≈ 1 MB frame
             raw = encode(frame)
             period = 1.0 / hz
+            enc_us = []
             for i in range(messages):
                 codec = i % 2 == 1
                 t = time.time_ns()
-                payload = encode(frame) if codec else raw
+                if codec:
+                    t0 = time.perf_counter()
+                    payload = encode(frame)
+                    enc_us.append((time.perf_counter() - t0) * 1e6)
+                else:
+                    payload = raw
                 pub.put(payload, attachment=pack_origin(t) + (b"c" if codec else b"r"))
                 time.sleep(max(0.0, period - (time.time_ns() - t) / 1e9))
             out, _ = child.communicate(timeout=60)
@@ -152,7 +160,11 @@ def measure_latency(messages: int, hz: float, no_shm: bool, points: int = 46_000
         if child.poll() is None:
             child.kill()
     lat = json.loads(out.strip().splitlines()[-1])
-    res = {"bytes": len(raw)}
+    # where the codec path's extra time goes: encode on the publisher, decode in the subscriber's
+    # callback, both timed inline (so as cold as they really are between messages, unlike the
+    # back-to-back round trips above)
+    res = {"bytes": len(raw), "inline_encode_us_p50": float(np.median(enc_us)) if enc_us else None,
+           "inline_decode_us_p50": float(np.median(lat.pop("decode_us"))) if lat.get("decode_us") else None}
     for k, v in lat.items():
         v = np.asarray(v)
         res[k] = {"received": int(v.size), "p50_ms": float(np.percentile(v, 50)), "p95_ms": float(np.percentile(v, 95))}
@@ -172,11 +184,13 @@ def main(args: argparse.Namespace) -> int:
     print(f"{'latency 1 MB (2 processes)':<34}{'p50 ms':>10}{'p95 ms':>12}")
     print(f"{'  raw bytes':<34}{raw['p50_ms']:>10.3f}{raw['p95_ms']:>12.3f}")
     print(f"{'  through the codec':<34}{cod['p50_ms']:>10.3f}{cod['p95_ms']:>12.3f}")
+    print(f"  of which encode (inline) {lat['inline_encode_us_p50']:.0f} us, decode (inline) {lat['inline_decode_us_p50']:.0f} us")
     print(f"codec overhead on p50: {overhead:.1f} % (target <= 20 %)")
     write_json(args.json, {
         "scan_roundtrip_us": scan["roundtrip_us"], "grid_roundtrip_us": grid["roundtrip_us"],
         "scan": scan, "grid": grid, "latency_raw_p50_ms": raw["p50_ms"], "latency_raw_p95_ms": raw["p95_ms"],
         "latency_codec_p50_ms": cod["p50_ms"], "latency_codec_p95_ms": cod["p95_ms"],
         "latency_frame_bytes": raw["bytes"], "codec_overhead_pct": overhead, "shm": not args.no_shm,
+        "inline_encode_us_p50": lat["inline_encode_us_p50"], "inline_decode_us_p50": lat["inline_decode_us_p50"],
     })
     return 0
