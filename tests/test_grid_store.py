@@ -118,3 +118,29 @@ def test_the_voxels_of_a_few_ground_tiles_are_found_by_key_ranges_exactly():
         want = np.array([(x, y) in tiles for x, y in zip(tx.tolist(), ty.tolist(), strict=True)], bool)
         np.testing.assert_array_equal(got[mine], every[want])  # same voxels, same (key) order
         assert len(_lowest_of_sorted(got[mine])) == len(_lowest_of_sorted(every[want]))
+
+
+def test_prune_forgets_far_voxels_as_an_eviction_and_the_grid_stays_exact():
+    """GridBuilder.prune drops the voxels beyond a radius (bounding the copy when evictions were lost
+    with dropped MapUpdates); what stays builds the same grid as a builder that never saw them."""
+    from services.grid_publisher.grid import GridBuilder, GridSettings
+
+    rng = np.random.default_rng(8)
+    near = np.column_stack([rng.integers(-80, 80, (4000, 2)), rng.integers(0, 10, 4000)])
+    far = np.column_stack([rng.integers(700, 760, (3000, 1)), rng.integers(-30, 30, (3000, 1)), rng.integers(0, 10, 3000)])
+    a, b = GridBuilder(GridSettings(size_m=12.0)), GridBuilder(GridSettings(size_m=12.0))
+    up = _update(rng, np.concatenate([near, far]), 1, np.zeros((0, 3)))
+    a.apply(up)
+    keep = np.zeros(len(up.ijk), bool)
+    keep[:len(near)] = True
+    b.apply(up.model_copy(update={k: getattr(up, k)[keep] for k in
+                                  ("ijk", "hits", "density_max_kg_m2", "density_mean_kg_m2", "p_plants", "class_id",
+                                   "last_seen_ns")}))
+    a.build(np.zeros(2))  # the far voxels were part of a built state before the prune
+    assert a.prune(np.zeros(2), 30.0) == len(np.unique(far, axis=0))
+    assert len(a.store) == len(b.store) == len(np.unique(near, axis=0))
+    assert a.prune(np.zeros(2), 30.0) == 0
+    (oa, la), (ob, lb) = a.build(np.zeros(2)), b.build(np.zeros(2))
+    np.testing.assert_array_equal(oa, ob)
+    for k in la:
+        np.testing.assert_array_equal(la[k], lb[k], err_msg=k)

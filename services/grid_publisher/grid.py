@@ -398,6 +398,29 @@ class GridBuilder:
         else:
             self._dirty = (self._dirty or set()) | tiles
 
+    def prune(self, center_xy: np.ndarray, radius_m: float) -> int:
+        """Forget the voxels whose centre lies farther than ``radius_m`` (horizontal, metres) from
+        ``center_xy`` (world), as an eviction through :meth:`apply` (so tiles and cells follow).
+        Returns how many. The map keeper evicts them too, but an eviction lost with a dropped
+        MapUpdate would otherwise stay in this copy for ever: in a 10 Hz soak with queue drops the
+        copy held 6.6 M voxels against the keeper's 2.1 M, and the process grew ~40 MB a minute."""
+        st = self.store
+        if not len(st) or st.voxel_size_m is None:
+            return 0
+        ijk = st.col("ijk_")[st.key_order()]
+        vs = st.voxel_size_m
+        dx = (ijk[:, 0] + 0.5) * vs - float(center_xy[0])
+        dy = (ijk[:, 1] + 0.5) * vs - float(center_xy[1])
+        far = ijk[dx * dx + dy * dy > radius_m * radius_m]
+        if len(far):
+            z = np.zeros(0)
+            self.apply(MapUpdate(robot="local", seq=0, stamp_ns=0, frame_id="world", voxel_size_m=vs,
+                                 ijk=np.zeros((0, 3), np.int32), hits=z.astype(np.uint32),
+                                 density_max_kg_m2=z.astype(np.float32), density_mean_kg_m2=z.astype(np.float32),
+                                 p_plants=z.astype(np.float32), class_id=z.astype(np.uint8),
+                                 last_seen_ns=z.astype(np.int64), evicted_ijk=far.astype(np.int32)))
+        return len(far)
+
     def _refit_ground(self) -> None:
         vs = self.store.voxel_size_m
 

@@ -20,7 +20,9 @@ never do) — :func:`decode_grid_reply` handles both.
 
 Options (``--opt`` or ``[services.grid_publisher]``): ``max_hz`` (10), ``tick_hz``, ``size_m`` (40), ``resolution_m``
 (0.1), ``unknown_kg_m2`` (default the robot mass), ``robot_height_m`` (default the profile height),
-``tile_m`` (5), ``ground_tol_m``, ``min_hits``, ``max_window_cells`` (4 000 000), ``idle_republish_s``.
+``tile_m`` (5), ``ground_tol_m``, ``min_hits``, ``max_window_cells`` (4 000 000), ``idle_republish_s``,
+``keep_radius_m`` (65: the local map copy is pruned to it around the robot every ``prune_every_s`` = 5 s
+of map time, so evictions lost with dropped map updates cannot make it grow; status ``pruned``).
 """
 from __future__ import annotations
 
@@ -88,6 +90,14 @@ class GridPublisher(Service):
                                 ground_tol_m=o.get("ground_tol_m"), min_hits=int(o.get("min_hits", 1)),
                                 ground=GroundSettings(tile_m=float(o.get("tile_m", 5.0))))
         self.builder = GridBuilder(settings)
+        # the local map copy is pruned to this radius around the robot every prune_every_s (map
+        # time), so evictions lost with dropped MapUpdates cannot make it grow (GridBuilder.prune);
+        # default: the map keeper's eviction radius (60 m) + 5 m, so that normally nothing is left to
+        # prune, and never less than the window and its ground tiles need
+        self.keep_radius_m = max(float(o.get("keep_radius_m", 65.0)), 0.75 * settings.size_m + 2 * settings.ground.tile_m)
+        self.prune_every_s = float(o.get("prune_every_s", 5.0))
+        self._last_prune_ns: int | None = None
+        self.pruned = 0
         self.inputs = {"map_update": Input("map_update", MapUpdate, mode="fifo", depth=int(o.get("depth", 64))),
                        "odom_pose": Input("odom_pose", Pose, mode="latest")}
         self.outputs = {"grid": Output("grid")}
@@ -122,6 +132,19 @@ class GridPublisher(Service):
         refused_by_decoder = ic.rejected - self._map_refused
         return max(0, ic.received - ic.queue_dropped - self._map_seen - refused_by_decoder)
 
+    def _maybe_prune(self, stamp_ns: int) -> None:
+        if self._last_prune_ns is not None and stamp_ns - self._last_prune_ns < self.prune_every_s * 1e9:
+            return
+        xy = self.pose_xy_yaw if self.pose_xy_yaw is not None else getattr(self, "_fallback_pose", None)
+        if xy is None:
+            return
+        self._last_prune_ns = stamp_ns
+        n = self.builder.prune(np.asarray(xy[:2]), self.keep_radius_m)
+        self.pruned += n
+        if n:
+            self.log.info("pruned service=%s voxels=%d radius_m=%.0f (beyond the keeper's eviction radius: "
+                          "evictions lost with dropped map updates)", self.name, n, self.keep_radius_m)
+
     def _may_publish(self, now: float) -> bool:
         """Rate limit: at most max_hz grids a second on average, one may come half a period early."""
         period = 1.0 / self.max_hz
@@ -135,6 +158,7 @@ class GridPublisher(Service):
             except FrameError:
                 self._map_refused += 1
                 raise
+            self._maybe_prune(frame.stamp_ns)
             self.changed = True
             if self.map_pending:
                 self._folded += 1
@@ -239,7 +263,7 @@ class GridPublisher(Service):
         return zstandard.ZstdCompressor(level=3).compress(data) if comp == "zstd" else data
 
     def status_extra(self) -> dict:
-        return {"voxels": len(self.builder.store), "builds": self.builds, "build_ms_last": round(self.build_ms_last, 2),
+        return {"voxels": len(self.builder.store), "pruned": self.pruned, "builds": self.builds, "build_ms_last": round(self.build_ms_last, 2),
                 "cells_recomputed_last": self.builder.cells_recomputed, "map_updates_coalesced": self.coalesced,
                 "builds_deferred": self.deferred, "max_hz": self.max_hz,
                 "grid_seq": self.seq - 1, "queries": self.queries, "ground_fits": self.builder.ground.fits,
