@@ -26,6 +26,7 @@ of map time, so evictions lost with dropped map updates cannot make it grow; sta
 """
 from __future__ import annotations
 
+import logging
 import math
 import time
 
@@ -141,9 +142,9 @@ class GridPublisher(Service):
         self._last_prune_ns = stamp_ns
         n = self.builder.prune(np.asarray(xy[:2]), self.keep_radius_m)
         self.pruned += n
-        if n:
-            self.log.info("pruned service=%s voxels=%d radius_m=%.0f (beyond the keeper's eviction radius: "
-                          "evictions lost with dropped map updates)", self.name, n, self.keep_radius_m)
+        if n:  # a few at the rim are normal (the keeper evicts once a second); many mean lost evictions
+            self.log.log(logging.INFO if n >= 10_000 else logging.DEBUG, "pruned service=%s voxels=%d radius_m=%.0f",
+                         self.name, n, self.keep_radius_m)
 
     def _may_publish(self, now: float) -> bool:
         """Rate limit: at most max_hz grids a second on average, one may come half a period early."""
