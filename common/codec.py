@@ -43,40 +43,29 @@ def _plain(value: Any) -> Any:
 
 #: arrays of at least this many bytes are not copied into msgpack's buffer but joined in place
 _BIG = 16 * 1024
-_packb = msgpack.Packer(use_bin_type=True).pack  # autoreset: returns the bytes of one object
-
-
-def _map_header(n: int) -> bytes:
-    return bytes([0x80 | n]) if n < 16 else (struct.pack(">BH", 0xDE, n) if n < 65536 else struct.pack(">BI", 0xDF, n))
+_packer = msgpack.Packer(use_bin_type=True)  # autoreset: each pack* call returns the bytes of one item
 
 
 def _bin_header(n: int) -> bytes:
+    """msgpack bin 8/16/32 header (msgpack's Packer has no public call for it)."""
     return struct.pack(">BB", 0xC4, n) if n < 256 else (struct.pack(">BH", 0xC5, n) if n < 65536 else
                                                           struct.pack(">BI", 0xC6, n))
 
 
 def _pack_parts(value: Any, parts: list) -> None:
-    """Append the msgpack encoding of a plain value to ``parts``: small items packed by msgpack, big
-    array buffers as (bin header, the buffer itself), so :func:`encode` copies each array once."""
+    """Append the msgpack encoding of a plain value to ``parts``: maps item by item, big array
+    buffers as (bin header, the buffer itself), everything else packed by msgpack, so
+    :func:`encode` copies each big array once."""
     if isinstance(value, dict):
-        if any(isinstance(v, dict) for v in value.values()):
-            parts.append(_map_header(len(value)))
-            for k, v in value.items():
-                parts.append(_packb(k))
-                _pack_parts(v, parts)
-            return
-        data = value.get("data")
-        if isinstance(data, memoryview) and data.nbytes >= _BIG:
-            parts.append(_map_header(len(value)))
-            for k, v in value.items():
-                parts.append(_packb(k))
-                if k == "data":
-                    parts.append(_bin_header(data.nbytes))
-                    parts.append(data.cast("B") if data.ndim != 1 or data.format != "B" else data)
-                else:
-                    parts.append(_packb(v))
-            return
-    parts.append(_packb(value))
+        parts.append(_packer.pack_map_header(len(value)))
+        for k, v in value.items():
+            parts.append(_packer.pack(k))
+            _pack_parts(v, parts)
+    elif isinstance(value, memoryview) and value.nbytes >= _BIG:
+        parts.append(_bin_header(value.nbytes))
+        parts.append(value.cast("B") if value.ndim != 1 or value.format != "B" else value)
+    else:
+        parts.append(_packer.pack(value))
 
 
 def encode(frame: Frame) -> bytes:
