@@ -7,6 +7,7 @@ import logging
 import zenoh
 
 from common.config import ZenohSettings
+from common.keys import ALL_STATUS
 
 log = logging.getLogger("tta.bus")
 
@@ -53,7 +54,7 @@ def wait_connected(session: zenoh.Session, timeout: float = 3.0) -> bool:
     return False
 
 
-def barrier(session: zenoh.Session, key_expr: str = "tta/*/status/*", timeout_s: float = 2.0) -> int:
+def barrier(session: zenoh.Session, key_expr: str = ALL_STATUS, timeout_s: float = 2.0) -> int:
     """Block until everything this session has put so far has left it: a query sent after the puts
     on the same links and priority lane (Zenoh keeps order per link and lane) is answered by every
     queryable matching ``key_expr`` (the services' status queryables by default) only after they

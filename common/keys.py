@@ -41,6 +41,10 @@ def check_robot(robot: str) -> str:
     return robot
 
 
+#: every robot's every service status queryable (``Keys.status`` is one robot's)
+ALL_STATUS = f"{PREFIX}/*/status/*"
+
+
 @dataclass(frozen=True)
 class Keys:
     """Key expressions for one robot: ``Keys('r1').topic('lidar_scan') == 'tta/r1/lidar/scan'``."""
