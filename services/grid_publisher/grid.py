@@ -407,7 +407,7 @@ class GridBuilder:
         st = self.store
         if not len(st) or st.voxel_size_m is None:
             return 0
-        ijk = st.col("ijk_")[st.key_order()]
+        ijk = self._all_ijk()
         vs = st.voxel_size_m
         dx = (ijk[:, 0] + 0.5) * vs - float(center_xy[0])
         dy = (ijk[:, 1] + 0.5) * vs - float(center_xy[1])
@@ -421,11 +421,12 @@ class GridBuilder:
                                  last_seen_ns=z.astype(np.int64), evicted_ijk=far.astype(np.int32)))
         return len(far)
 
+    def _all_ijk(self) -> np.ndarray:
+        """Every voxel's ijk in key order (O(map): for a refit of every tile, or a prune)."""
+        return self.store.col("ijk_")[self.store.key_order()]
+
     def _refit_ground(self) -> None:
         vs = self.store.voxel_size_m
-
-        def all_ijk():  # every voxel in key order (only when a refit needs them: O(map))
-            return self.store.col("ijk_")[self.store.key_order()]
         now = time.monotonic()
         if not self._all_dirty and now - self._last_refit < self.s.ground_refit_s:
             new_tiles = {t for t in (self._dirty or ()) if t not in self.ground.level}
@@ -435,7 +436,7 @@ class GridBuilder:
             return
         self._last_refit = now
         if self._all_dirty:
-            ijk = all_ijk()
+            ijk = self._all_ijk()
             low = ijk[_lowest_of_sorted(ijk)]
             self.ground.refit((low + 0.5) * vs, None)
         elif self._dirty:

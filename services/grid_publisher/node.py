@@ -136,7 +136,7 @@ class GridPublisher(Service):
     def _maybe_prune(self, stamp_ns: int) -> None:
         if self._last_prune_ns is not None and stamp_ns - self._last_prune_ns < self.prune_every_s * 1e9:
             return
-        xy = self.pose_xy_yaw if self.pose_xy_yaw is not None else getattr(self, "_fallback_pose", None)
+        xy = self._centre()
         if xy is None:
             return
         self._last_prune_ns = stamp_ns
