@@ -143,6 +143,7 @@ def per_minute(latencies_ms: list[float], resources: dict, seconds: float) -> li
 def main(args: argparse.Namespace) -> int:
     import socket
 
+    from common.cli import config_from_args
     from common.cmd_bench import write_json
     from deploy.cmd_demo import scenario_recording
     from deploy.metrics import percentiles
@@ -156,8 +157,6 @@ def main(args: argparse.Namespace) -> int:
         s.bind(("127.0.0.1", 0))
         endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
     services = [s.strip() for s in args.services.split(",") if s.strip()] if args.services else None
-    from common.cli import config_from_args
-
     options = config_from_args(args).services  # [services.<name>] of --config: options per service
     print(f"bench pipeline: {recording} looped for {seconds:.0f} s at {args.rate:g} Hz; logs in {args.out}/logs",
           flush=True)

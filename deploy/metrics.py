@@ -131,11 +131,16 @@ def _matched_poses(estimated: Sequence[Pose], truth: Sequence[Pose]) -> tuple[np
     return np.stack([a for a, _ in pairs]), np.stack([b for _, b in pairs])
 
 
+def _first_pose_alignment(E: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """T_truthworld_estworld that puts the first estimated pose on the first true one."""
+    return T[0] @ inv_T(E[0])
+
+
 def frame_alignment(estimated: Sequence[Pose], truth: Sequence[Pose]) -> np.ndarray | None:
     """T_truthworld_estworld from the first pose both have (the odometry's world frame is where its
     first scan was, the scenario's is the field's), or None without a common stamp."""
     E, T = _matched_poses(estimated, truth)
-    return T[0] @ inv_T(E[0]) if len(E) else None
+    return _first_pose_alignment(E, T) if len(E) else None
 
 
 def odometry_drift(estimated: Sequence[Pose], truth: Sequence[Pose]) -> dict:
@@ -143,7 +148,7 @@ def odometry_drift(estimated: Sequence[Pose], truth: Sequence[Pose]) -> dict:
     E, T = _matched_poses(estimated, truth)
     if len(E) < 2:
         return {"drift_pct": None, "poses": len(E), "reason": "fewer than two odometry poses matched truth stamps"}
-    E_al = (T[0] @ inv_T(E[0])) @ E  # estimated poses in the truth's world frame
+    E_al = _first_pose_alignment(E, T) @ E  # estimated poses in the truth's world frame
     err = np.linalg.norm(E_al[:, :3, 3] - T[:, :3, 3], axis=1)
     dist = float(np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1).sum())
     return {"drift_pct": round(100.0 * float(err[-1]) / dist, 3) if dist > 1e-6 else None,
