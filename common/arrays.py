@@ -101,7 +101,7 @@ def from_wire(value: dict, spec: ArraySpec | None = None) -> np.ndarray:
         raise fail(f"shape {shape!r}")
     try:
         dt = np.dtype(dtype_s)
-    except TypeError:
+    except Exception:  # numpy parses dtype strings: TypeError, ValueError, even SyntaxError for ","
         raise fail(f"dtype {dtype_s!r}") from None
     if dt.kind not in "biuf" or dt.byteorder == ">":
         raise fail(f"dtype {dtype_s!r}")

@@ -20,7 +20,7 @@ from common.cmd_bench import write_json
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--repeat", type=int, default=200, help="codec round trips per frame type")
     p.add_argument("--messages", type=int, default=300, help="messages per latency run")
-    p.add_argument("--hz", type=float, default=50.0, help="publish rate of the latency runs")
+    p.add_argument("--hz", type=float, default=50.0, help="publish rate of the paced latency run (a ping-pong run follows)")
     p.add_argument("--no-shm", action="store_true", help="disable Zenoh shared memory (TCP only)")
 
 
@@ -90,6 +90,8 @@ def _subscriber(endpoint: str, n: int, no_shm: bool) -> None:
     lat: dict[str, list[float]] = {"raw": [], "codec": [], "decode_us": []}
     done = threading.Event()
 
+    ack = s.declare_publisher("bench/codec/ack", express=True)
+
     def cb(sample):
         data = sample.payload.to_bytes()
         att = sample.attachment.to_bytes()
@@ -99,6 +101,7 @@ def _subscriber(endpoint: str, n: int, no_shm: bool) -> None:
             decode(data)
             lat["decode_us"].append((time.perf_counter() - t0) * 1e6)
         lat["codec" if codec else "raw"].append((time.time_ns() - unpack_origin(sample.attachment)) / 1e6)
+        ack.put(b"")
         if len(lat["raw"]) + len(lat["codec"]) >= n:
             done.set()
 
@@ -106,6 +109,7 @@ def _subscriber(endpoint: str, n: int, no_shm: bool) -> None:
     print("ready", flush=True)
     done.wait(120)
     sub.undeclare()
+    ack.undeclare()
     s.close()
     print(json.dumps(lat), flush=True)
 
@@ -119,7 +123,14 @@ def _free_port() -> int:
 
 
 def measure_latency(messages: int, hz: float, no_shm: bool, points: int = 46_000) -> dict:
-    """Alternate raw and codec messages in one run (so machine load hits both alike)."""
+    """Alternate raw and codec messages in one run (so machine load hits both alike).
+
+    ``hz > 0``: paced, one message every 1/hz s (the processes idle in between, as a sensor
+    stream leaves them). ``hz == 0``: ping-pong, each message sent as soon as the subscriber has
+    acknowledged the previous one (zenoh's own z_ping/z_pong method: no idle time, warm caches).
+    """
+    import threading
+
     import zenoh
 
     from common.bus import zenoh_config
@@ -137,10 +148,12 @@ def measure_latency(messages: int, hz: float, no_shm: bool, points: int = 46_000
         s = zenoh.open(cfg)
         try:
             pub = s.declare_publisher("bench/codec", congestion_control=zenoh.CongestionControl.BLOCK)
+            acked = threading.Event()
+            ack_sub = s.declare_subscriber("bench/codec/ack", zenoh.handlers.Callback(lambda _s: acked.set(), indirect=False))
             time.sleep(1.0)
             frame = lidar_scan(points)  # 46 000 points ≈ 1 MB frame
             raw = encode(frame)
-            period = 1.0 / hz
+            period = 1.0 / hz if hz > 0 else 0.0
             enc_us = []
             for i in range(messages):
                 codec = i % 2 == 1
@@ -151,9 +164,14 @@ def measure_latency(messages: int, hz: float, no_shm: bool, points: int = 46_000
                     enc_us.append((time.perf_counter() - t0) * 1e6)
                 else:
                     payload = raw
+                acked.clear()
                 pub.put(payload, attachment=pack_origin(t) + (b"c" if codec else b"r"))
-                time.sleep(max(0.0, period - (time.time_ns() - t) / 1e9))
+                if hz > 0:
+                    time.sleep(max(0.0, period - (time.time_ns() - t) / 1e9))
+                elif not acked.wait(5.0):
+                    raise RuntimeError(f"no acknowledgement of message {i} within 5 s")
             out, _ = child.communicate(timeout=60)
+            ack_sub.undeclare()
         finally:
             s.close()
     finally:
@@ -171,26 +189,36 @@ def measure_latency(messages: int, hz: float, no_shm: bool, points: int = 46_000
     return res
 
 
+def _overhead(lat: dict) -> float:
+    return (lat["codec"]["p50_ms"] - lat["raw"]["p50_ms"]) / lat["raw"]["p50_ms"] * 100.0
+
+
 def main(args: argparse.Namespace) -> int:
     scan = time_roundtrip(lidar_scan(), args.repeat)
     grid = time_roundtrip(grid_frame(), args.repeat)
-    lat = measure_latency(args.messages, args.hz, args.no_shm)
-    raw, cod = lat["raw"], lat["codec"]
-    raw["bytes"] = lat["bytes"]
-    overhead = (cod["p50_ms"] - raw["p50_ms"]) / raw["p50_ms"] * 100.0
+    paced = measure_latency(args.messages, args.hz, args.no_shm)
+    pp = measure_latency(args.messages, 0.0, args.no_shm)
     print(f"{'what':<34}{'bytes':>10}{'encode us':>12}{'decode us':>12}{'MB/s':>10}")
     for name, r in (("LidarScan 64k points", scan), ("Grid 400x400x6", grid)):
         print(f"{name:<34}{r['bytes']:>10}{r['encode_us']:>12.0f}{r['decode_us']:>12.0f}{r['mb_per_s']:>10.0f}")
-    print(f"{'latency 1 MB (2 processes)':<34}{'p50 ms':>10}{'p95 ms':>12}")
-    print(f"{'  raw bytes':<34}{raw['p50_ms']:>10.3f}{raw['p95_ms']:>12.3f}")
-    print(f"{'  through the codec':<34}{cod['p50_ms']:>10.3f}{cod['p95_ms']:>12.3f}")
-    print(f"  of which encode (inline) {lat['inline_encode_us_p50']:.0f} us, decode (inline) {lat['inline_decode_us_p50']:.0f} us")
-    print(f"codec overhead on p50: {overhead:.1f} % (target <= 20 %)")
+    print(f"latency, {paced['bytes']} B frames between 2 processes   p50 ms      p95 ms   encode us   decode us")
+    for name, lat in ((f"paced {args.hz:g} Hz", paced), ("ping-pong", pp)):
+        for k, label in (("raw", "raw bytes"), ("codec", "through the codec")):
+            r = lat[k]
+            extra = (f"{lat['inline_encode_us_p50']:>12.0f}{lat['inline_decode_us_p50']:>12.0f}" if k == "codec" else "")
+            print(f"  {name + ', ' + label:<44}{r['p50_ms']:>8.3f}{r['p95_ms']:>12.3f}{extra}")
+        print(f"  {name}: codec overhead on p50 {_overhead(lat):.1f} % (target <= 20 %)")
+    raw, cod = paced["raw"], paced["codec"]
     write_json(args.json, {
         "scan_roundtrip_us": scan["roundtrip_us"], "grid_roundtrip_us": grid["roundtrip_us"],
         "scan": scan, "grid": grid, "latency_raw_p50_ms": raw["p50_ms"], "latency_raw_p95_ms": raw["p95_ms"],
         "latency_codec_p50_ms": cod["p50_ms"], "latency_codec_p95_ms": cod["p95_ms"],
-        "latency_frame_bytes": raw["bytes"], "codec_overhead_pct": overhead, "shm": not args.no_shm,
-        "inline_encode_us_p50": lat["inline_encode_us_p50"], "inline_decode_us_p50": lat["inline_decode_us_p50"],
+        "latency_frame_bytes": paced["bytes"], "codec_overhead_pct": _overhead(paced), "paced_hz": args.hz,
+        "shm": not args.no_shm,
+        "inline_encode_us_p50": paced["inline_encode_us_p50"], "inline_decode_us_p50": paced["inline_decode_us_p50"],
+        "pingpong": {"latency_raw_p50_ms": pp["raw"]["p50_ms"], "latency_raw_p95_ms": pp["raw"]["p95_ms"],
+                     "latency_codec_p50_ms": pp["codec"]["p50_ms"], "latency_codec_p95_ms": pp["codec"]["p95_ms"],
+                     "codec_overhead_pct": _overhead(pp), "inline_encode_us_p50": pp["inline_encode_us_p50"],
+                     "inline_decode_us_p50": pp["inline_decode_us_p50"]},
     })
     return 0

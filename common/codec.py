@@ -2,18 +2,27 @@
 
 ``encode(frame)`` writes ``{"schema": id, <fields>}``; ``decode(payload, expected, robot)`` checks
 the schema id, every array's dtype/shape/byte length/finiteness and the robot, and raises one
-:class:`FrameError` naming schema, field and reason. Decoded arrays view the payload (no copy).
+:class:`FrameError` naming schema, field and reason.
+
+Both directions use msgspec's msgpack codec (the bytes are standard msgpack, the same as
+``msgpack.packb``): encode copies each array once, straight into the payload, and decode of a
+``bytes`` payload is zero-copy: the arrays are read-only views into it. msgspec needs a type to
+decode ``bin`` as a view, so each schema gets a wire struct derived from its pydantic model
+(:func:`_wire_decoder`); a payload that does not fit it (garbage, a wrong field, a missing
+one…) is decoded again by the general path, plain msgpack plus pydantic, which names the error.
 """
 from __future__ import annotations
 
-import struct
+import types
+import typing
 from typing import Any, TypeVar
 
 import msgpack
+import msgspec
 import numpy as np
 from pydantic import BaseModel, ValidationError
 
-from common.arrays import to_wire
+from common.arrays import ArraySpec, to_wire
 from common.frames import SCHEMAS, Frame
 
 F = TypeVar("F", bound=Frame)
@@ -41,45 +50,102 @@ def _plain(value: Any) -> Any:
     return value
 
 
-#: arrays of at least this many bytes are not copied into msgpack's buffer but joined in place
-_BIG = 16 * 1024
-_packer = msgpack.Packer(use_bin_type=True)  # autoreset: each pack* call returns the bytes of one item
-
-
-def _bin_header(n: int) -> bytes:
-    """msgpack bin 8/16/32 header (msgpack's Packer has no public call for it)."""
-    return struct.pack(">BB", 0xC4, n) if n < 256 else (struct.pack(">BH", 0xC5, n) if n < 65536 else
-                                                          struct.pack(">BI", 0xC6, n))
-
-
-def _pack_parts(value: Any, parts: list) -> None:
-    """Append the msgpack encoding of a plain value to ``parts``: maps item by item, big array
-    buffers as (bin header, the buffer itself), everything else packed by msgpack, so
-    :func:`encode` copies each big array once."""
-    if isinstance(value, dict):
-        parts.append(_packer.pack_map_header(len(value)))
-        for k, v in value.items():
-            parts.append(_packer.pack(k))
-            _pack_parts(v, parts)
-    elif isinstance(value, memoryview) and value.nbytes >= _BIG:
-        parts.append(_bin_header(value.nbytes))
-        parts.append(value.cast("B") if value.ndim != 1 or value.format != "B" else value)
-    else:
-        parts.append(_packer.pack(value))
+_encoder = msgspec.msgpack.Encoder()
 
 
 def encode(frame: Frame) -> bytes:
-    """Frame -> msgpack bytes (little-endian, C-order array bytes).
-
-    Byte for byte what ``msgpack.packb(body, use_bin_type=True)`` gives, but array bytes are copied
-    once (straight into the result) instead of into msgpack's buffer and again into the result.
-    """
+    """Frame -> msgpack bytes (little-endian, C-order array bytes, each copied once)."""
     body = {"schema": frame.schema_id}
     for k in type(frame).model_fields:
         body[k] = _plain(getattr(frame, k))
-    parts: list = []
-    _pack_parts(body, parts)
-    return b"".join(parts)
+    return _encoder.encode(body)
+
+
+# --- decode: the zero-copy path --------------------------------------------------------------------
+
+
+class _WireArray(msgspec.Struct, forbid_unknown_fields=True):
+    """One array on the wire; ``data`` views the payload."""
+
+    dtype: str
+    shape: list[int]
+    data: memoryview
+
+
+class _Head(msgspec.Struct):
+    schema: str
+
+
+_head_decoder = msgspec.msgpack.Decoder(_Head)
+
+
+def _is_array(ann: Any) -> bool:
+    return any(isinstance(m, ArraySpec) for m in getattr(ann, "__metadata__", ()))
+
+
+def _wire_type(ann: Any, metadata: list) -> Any:
+    """The msgspec type of one field: arrays (also optional ones and ``dict[str, array]``) as
+    :class:`_WireArray`; anything else stays raw msgpack for the general decoder."""
+    if any(isinstance(m, ArraySpec) for m in metadata) or _is_array(ann):
+        return _WireArray
+    args = typing.get_args(ann)
+    if typing.get_origin(ann) in (typing.Union, types.UnionType) and len(args) == 2 and type(None) in args:
+        inner = args[0] if args[1] is type(None) else args[1]
+        if _is_array(inner):
+            return _WireArray | None
+    if typing.get_origin(ann) is dict and len(args) == 2 and args[0] is str and _is_array(args[1]):
+        return dict[str, _WireArray]
+    return msgspec.Raw
+
+
+_wire_decoders: dict[type[Frame], tuple[msgspec.msgpack.Decoder, tuple[tuple[str, bool], ...]]] = {}
+
+
+def _wire_decoder(model: type[Frame]) -> tuple[msgspec.msgpack.Decoder, tuple[tuple[str, bool], ...]]:
+    """(decoder of the model's wire struct, ((field, is raw msgpack), …)); built once per model."""
+    got = _wire_decoders.get(model)
+    if got is None:
+        fields = [("schema", str)]
+        kinds = []
+        for name, info in model.model_fields.items():
+            t = _wire_type(info.annotation, info.metadata)
+            fields.append((name, t, msgspec.UNSET))
+            kinds.append((name, t is msgspec.Raw))
+        struct = msgspec.defstruct(f"Wire{model.__name__}", fields, forbid_unknown_fields=True)
+        got = _wire_decoders[model] = (msgspec.msgpack.Decoder(struct), tuple(kinds))
+    return got
+
+
+def _unwire(v: Any) -> Any:
+    if isinstance(v, _WireArray):
+        return {"dtype": v.dtype, "shape": v.shape, "data": v.data}
+    if isinstance(v, dict):
+        return {k: _unwire(x) for k, x in v.items()}
+    return v
+
+
+def _zero_copy_body(payload: bytes, want: tuple[type[Frame], ...]) -> tuple[type[Frame], dict] | None:
+    """(model, body) of a well-formed frame of an expected schema, arrays viewing ``payload``;
+    None wherever the general path has to look (and name the error)."""
+    try:
+        model = SCHEMAS.get(_head_decoder.decode(payload).schema)
+        if model is None or (want and model not in want):
+            return None
+        decoder, kinds = _wire_decoder(model)
+        wire = decoder.decode(payload)
+        body = {}
+        for name, raw in kinds:
+            v = getattr(wire, name)
+            if v is msgspec.UNSET:
+                continue
+            # non-array fields through msgpack itself, exactly as the general path reads them
+            body[name] = msgpack.unpackb(v, raw=False, strict_map_key=True, use_list=True) if raw else _unwire(v)
+        return model, body
+    except Exception:  # anything odd: the general path decides, and says why
+        return None
+
+
+# --- decode ----------------------------------------------------------------------------------------
 
 
 def _field_of(err: dict) -> str:
@@ -87,14 +153,8 @@ def _field_of(err: dict) -> str:
     return ".".join(loc) if loc else "<frame>"
 
 
-def decode(payload: bytes | bytearray | memoryview, expected: type[F] | tuple[type[Frame], ...] | None = None,
-           robot: str | None = None) -> F:
-    """msgpack bytes -> validated frame.
-
-    ``expected``: the model (or models) accepted; ``robot``: the robot name the frame must carry.
-    Raises :class:`FrameError` for anything else.
-    """
-    want = expected if isinstance(expected, tuple) else ((expected,) if expected else ())
+def _general_body(payload: bytes | bytearray | memoryview, want: tuple[type[Frame], ...]) -> tuple[type[Frame], dict]:
+    """(model, body) via plain msgpack (arrays' bytes copied), or the FrameError saying what is wrong."""
     want_name = "|".join(m.schema_id for m in want) if want else "frame"
     try:
         body = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True)
@@ -110,14 +170,28 @@ def decode(payload: bytes | bytearray | memoryview, expected: type[F] | tuple[ty
         raise FrameError(want_name, "schema", f"unknown schema id {sid!r}")
     if want and model not in want:
         raise FrameError(want_name, "schema", f"expected {want_name}, got {sid}")
+    return model, body
+
+
+def decode(payload: bytes | bytearray | memoryview, expected: type[F] | tuple[type[Frame], ...] | None = None,
+           robot: str | None = None) -> F:
+    """msgpack bytes -> validated frame.
+
+    ``expected``: the model (or models) accepted; ``robot``: the robot name the frame must carry.
+    Raises :class:`FrameError` for anything else. The arrays of a frame decoded from ``bytes``
+    view the payload (read-only, no copy); from a mutable buffer they are copies.
+    """
+    want = expected if isinstance(expected, tuple) else ((expected,) if expected else ())
+    got = _zero_copy_body(payload, want) if isinstance(payload, bytes) else None
+    model, body = got if got is not None else _general_body(payload, want)
     try:
         frame = model.model_validate(body)
     except ValidationError as e:
         first = e.errors(include_url=False)[0]
         more = f" (+{e.error_count() - 1} more)" if e.error_count() > 1 else ""
-        raise FrameError(sid, _field_of(first), f"{first['msg']}{more}") from None
+        raise FrameError(model.schema_id, _field_of(first), f"{first['msg']}{more}") from None
     except (TypeError, ValueError) as e:
-        raise FrameError(sid, "<frame>", str(e)) from None
+        raise FrameError(model.schema_id, "<frame>", str(e)) from None
     if robot is not None and frame.robot != robot:
-        raise FrameError(sid, "robot", f"frame is for robot {frame.robot!r}, this is {robot!r}")
+        raise FrameError(model.schema_id, "robot", f"frame is for robot {frame.robot!r}, this is {robot!r}")
     return frame

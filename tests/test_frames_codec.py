@@ -218,6 +218,9 @@ def test_wrong_dtype_shape_and_truncated_bytes_are_rejected_with_the_field():
     body["points"]["dtype"] = "<f8"
     e = expect(repack(body), "points", "expected float32 (N, 3)")
     assert e.schema == "tta.LidarScan/1"
+    for junk in (",", "f4,,", "(", "<f4 garbage"):  # numpy's dtype parser raises SyntaxError for some
+        body["points"]["dtype"] = junk
+        expect(repack(body), "points", "dtype")
     body = raw_body(scan(10))
     body["points"]["shape"] = [10, 4]
     expect(repack(body), "points", "data bytes for shape (10, 4)")
@@ -242,9 +245,24 @@ def test_nan_positions_and_foreign_robot_are_rejected():
 
 
 def test_decoded_arrays_are_zero_copy_views_of_the_payload():
-    payload = encode(scan(1000))
+    payload = encode(scan(1000, points=np.ones((1000, 3), np.float32)))
     frame = decode(payload, F.LidarScan)
-    assert not frame.points.flags.writeable and frame.points.base is not None
+    whole = np.frombuffer(payload, np.uint8)
+    for name in ("points", "intensity", "point_time_s", "ring"):
+        a = getattr(frame, name)
+        assert not a.flags.writeable and np.shares_memory(a, whole), name
+    layers = {"density_kg_m2": np.ones((50, 40), np.float32), "known": np.zeros((50, 40), np.float32)}
+    payload = encode(F.Grid(robot="r1", seq=1, stamp_ns=1, frame_id="world", origin_xy=np.zeros(2),
+                            resolution_m=0.1, layers=layers, robot_xy_yaw=np.zeros(3)))
+    grid = decode(payload, F.Grid)
+    assert all(np.shares_memory(v, np.frombuffer(payload, np.uint8)) for v in grid.layers.values())
+
+
+def test_frames_decoded_from_a_mutable_buffer_own_their_arrays():
+    buf = bytearray(encode(scan(100, points=np.ones((100, 3), np.float32))))
+    frame = decode(buf, F.LidarScan)
+    buf[:] = bytes(len(buf))
+    assert (frame.points == 1).all()
 
 
 def test_constructing_a_bad_frame_in_code_fails_with_a_readable_message():
@@ -255,8 +273,8 @@ def test_constructing_a_bad_frame_in_code_fails_with_a_readable_message():
 
 
 def test_big_arrays_encode_byte_for_byte_as_msgpack_packb():
-    """encode() joins big array buffers in place instead of letting msgpack copy them: the bytes
-    must still be exactly msgpack's (any msgpack reader, any language, reads them)."""
+    """encode() (msgspec) copies array buffers straight into the payload: the bytes must still be
+    exactly msgpack's (any msgpack reader, any language, reads them)."""
     rng = np.random.default_rng(3)
     n = 46_000
     big = scan(n, points=rng.normal(size=(n, 3)).astype(np.float32), intensity=rng.random(n, np.float32),

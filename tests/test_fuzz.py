@@ -10,6 +10,7 @@ import zenoh
 from conftest import status_of, wait_for, wait_service
 from test_runtime import scan
 
+from common import frames as F
 from common.codec import FrameError, decode, encode
 
 N_PAYLOADS = 2400
@@ -54,6 +55,47 @@ def is_invalid(payload: bytes) -> bool:
         return False
     except FrameError:
         return True
+
+
+def comparable(v):
+    """A frame's value with arrays as (bytes, dtype, shape), so == compares contents."""
+    if isinstance(v, np.ndarray):
+        return (v.tobytes(), v.dtype.str, v.shape)
+    if isinstance(v, dict):
+        return {k: comparable(x) for k, x in v.items()}
+    if hasattr(v, "__dict__"):
+        return (type(v).__name__, comparable(v.__dict__))
+    return v
+
+
+def outcome(payload) -> tuple:
+    try:
+        f = decode(payload, None, robot="r1")
+    except FrameError as e:
+        return ("rejected", e.schema, e.field, e.reason)
+    return ("ok", comparable(f))
+
+
+def test_zero_copy_and_general_decoders_agree_on_every_fuzzed_payload():
+    """decode() reads ``bytes`` through msgspec's zero-copy path and anything else through plain
+    msgpack; both must accept the same frames with the same values and name the same error."""
+    rng = random.Random(11)
+    layers = {"density_kg_m2": np.ones((6, 5), np.float32), "known": np.zeros((6, 5), np.float32)}
+    seeds = [encode(scan(seq, n=n)) for seq, n in ((1, 1), (2, 5), (3, 40))] + [
+        encode(F.Grid(robot="r1", seq=4, stamp_ns=1, frame_id="world", origin_xy=np.zeros(2), resolution_m=0.1,
+                      layers=layers, robot_xy_yaw=np.zeros(3))),
+        encode(F.PathCandidates(robot="r1", seq=5, stamp_ns=1, frame_id="world", paths=np.zeros((2, 3, 2)),
+                                n_poses=np.array([3, 2], np.int32))),
+        encode(F.Status(robot="r1", seq=6, stamp_ns=1, frame_id="robot", service="x", extra={"a": {"b": [1, 2]}})),
+        encode(F.Pose(robot="r1", seq=7, stamp_ns=1, frame_id="world", T_world_lidar=np.eye(4)))]
+    gen = mutations(rng, seeds)
+    kinds = set()
+    for _ in range(3000):
+        p = next(gen)
+        fast, general = outcome(bytes(p)), outcome(bytearray(p))
+        assert fast == general, (p[:80], fast[:4], general[:4])
+        kinds.add(fast[0])
+    assert kinds == {"ok", "rejected"}
 
 
 def test_fuzzed_payloads_are_all_rejected_and_service_keeps_serving(spawn, session):
