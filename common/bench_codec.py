@@ -2,7 +2,8 @@
 publisher→subscriber latency between two processes for ~1 MB frames, raw bytes vs through the codec.
 
 The codec path times encode on the publisher and decode on the subscriber, so the overhead is what
-a service really pays on top of Zenoh.
+a service really pays on top of Zenoh. Two latency runs: paced at ``--hz`` (the processes idle
+between messages, as between sensor frames) and ping-pong (back to back, zenoh's z_ping method).
 """
 from __future__ import annotations
 

@@ -7,7 +7,9 @@ its own process, launched as by ``tta up``) at its recorded timing, looped with 
 shifted each pass so that every frame is new to the pipeline (the drive restarts at the track's
 start: the odometry resets once per pass). Reported: scans in, scores out, drops/skips/rejects
 per stage (status counters), end-to-end latency scan→scores p50/p95/p99 (origin wall clock carried
-in the Zenoh attachment), per-stage latency, CPU % and RSS MB per process over time (one sample
+in the Zenoh attachment), per-stage latency (``e2e_ms_p95`` of each service's status; the benchmark
+itself subscribes only to the small ``odom_pose`` and ``paths_scores`` unless ``--observe-all``, so it
+does not add a copy of every grid and cloud to the load it measures), CPU % and RSS MB per process over time (one sample
 per ``--sample`` s), and, for soaks, latency p95 and RSS per minute (flat = no leak, no backlog).
 JSON keys: ``rate_hz``, ``scans_in``, ``scores_out``, ``dropped``, ``latency_ms: {p50, p95, p99}``,
 ``rss_mb_max`` and the details.
@@ -38,6 +40,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="out/bench_pipeline", help="logs of the services go to OUT/logs")
     p.add_argument("--services", default=None, help="comma-separated subset (default: the whole pipeline)")
     p.add_argument("--sample", type=float, default=1.0, help="CPU/RSS sampling period, s")
+    p.add_argument("--observe-all", action="store_true",
+                   help="also measure the big outputs here (grid, clouds, cubes): each one is one more copy "
+                        "of every frame for its publisher to send, which loads the pipeline measured")
+
+
+#: outputs the benchmark subscribes to by default: small frames (a pose, the scores) at both ends of
+#: the pipeline; the other stages' latency comes from their own status (``e2e_ms_p95``)
+OBSERVED = ("odom_pose", "paths_scores")
 
 
 @dataclass
@@ -162,7 +172,8 @@ def main(args: argparse.Namespace) -> int:
           flush=True)
     try:
         r = run_pipeline(recording, args.out, endpoint=endpoint, services=services, sample_period_s=args.sample,
-                         progress=False, feed=feeder, drain_idle_s=3.0, service_options=options)
+                         progress=False, feed=feeder, drain_idle_s=3.0, service_options=options,
+                         observe_topics=None if args.observe_all else list(OBSERVED))
     except RuntimeError as e:  # router or services did not come up
         log.error("%s", e)
         return 1
@@ -170,7 +181,7 @@ def main(args: argparse.Namespace) -> int:
                  if r.latency_by_stamp_ms.get(t)), None)
     scans_in = sum(n for k, n in r.play.sent.items() if k.endswith("/lidar/scan"))
     per_stage = {n: {k: s.get(k, 0) for k in ("received", "processed", "dropped", "skipped", "rejected", "errors",
-                                              "published", "latency_ms_p95")}
+                                              "published", "latency_ms_p95", "e2e_ms_p95")}
                  for n, s in r.status.items()}
     procs = {}
     for name, samples in r.resources.items():

@@ -78,10 +78,14 @@ class _Latency:
     """
 
     def __init__(self, session, keys: Keys, topics: list[str]):
-        import msgpack
+        import msgspec
         import zenoh
 
         from common.service import unpack_origin
+
+        class _Stamp(msgspec.Struct):  # reads one field of a frame, skipping its arrays
+            stamp_ns: int
+        stamps = msgspec.msgpack.Decoder(_Stamp)
 
         self.counts: dict[str, int] = defaultdict(int)
         self.lat: dict[str, list[float]] = defaultdict(list)
@@ -93,7 +97,7 @@ class _Latency:
 
         def stamp_of(sample) -> int | None:
             try:
-                return int(msgpack.unpackb(sample.payload.to_bytes(), raw=False)["stamp_ns"])
+                return stamps.decode(sample.payload.to_bytes()).stamp_ns
             except Exception:
                 return None
 
@@ -185,12 +189,16 @@ def service_statuses(session, keys: Keys, names: list[str], timeout_s: float = 5
 def run_pipeline(recording: str | Path, out_dir: str | Path, *, endpoint: str, robot: str = "r1",
                  services: list[str] | None = None, rate: float | str = 1.0, loop_seconds: float | None = None,
                  record_path: str | Path | None = None, record_topics: list[str] | None = None,
-                 service_options: dict[str, dict] | None = None, ready_timeout_s: float = 120.0,
+                 service_options: dict[str, dict] | None = None, observe_topics: list[str] | None = None,
+                 ready_timeout_s: float = 120.0,
                  drain_idle_s: float = 2.0, drain_timeout_s: float = 30.0, sample_period_s: float | None = 1.0,
                  progress: bool = True, stop: threading.Event | None = None, feed=None) -> RunResult:
     """Run the pipeline on ``recording`` once (or looped for ``loop_seconds``); see the module doc.
 
-    ``feed(session, stop) -> stats`` replaces the replay (stats need ``.sent``: key -> frames)."""
+    ``feed(session, stop) -> stats`` replaces the replay (stats need ``.sent``: key -> frames).
+    ``observe_topics``: the outputs whose latency is measured here (default: all); every observed
+    topic is one more copy of its frames for its publisher to send, so a benchmark observes only
+    small ones (the services' own ``e2e_ms_p95`` covers the rest)."""
     from common.bus import open_session
     from deploy.launcher import Launcher
     from replay.player import play
@@ -218,7 +226,7 @@ def run_pipeline(recording: str | Path, out_dir: str | Path, *, endpoint: str, r
         log.info("pipeline_ready services=%s seconds=%.1f", ",".join(launcher.services), time.monotonic() - t0)
         session = open_session(ZenohSettings(mode="peer", connect=[endpoint]))
         outs = output_topics(launcher.services)
-        latency = _Latency(session, keys, outs)
+        latency = _Latency(session, keys, outs if observe_topics is None else [t for t in outs if t in observe_topics])
         if record_path is not None:
             rec_topics = record_topics if record_topics is not None else outs
             recorder = Recorder(session, record_path, [keys.topic(t) for t in rec_topics], depth=4096,
