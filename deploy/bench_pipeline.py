@@ -4,8 +4,11 @@
 
 A park scenario recorded at ``--rate`` Hz (generated once and cached) is fed to all services (each
 its own process, launched as by ``tta up``) at its recorded timing, looped with seq and stamp_ns
-shifted each pass so that every frame is new to the pipeline (the drive restarts at the track's
-start: the odometry resets once per pass). Reported: scans in, scores out, drops/skips/rejects
+shifted each pass so that every frame is new to the pipeline. The drive restarts at the track's start,
+a jump no real robot makes, so each pass's stamps also skip ``--pass-gap`` s (default 2, beyond the
+odometry's ``gap_reset_s``): the odometry sees a sensor gap and resets, as it would after a real one.
+Without it, it registered the track's start against the map of its end, wrongly, and that map's
+overlapping copies made every pass slower (29 → 33 → 42 ms a scan over three passes, alone). Reported: scans in, scores out, drops/skips/rejects
 per stage (status counters), end-to-end latency scan→scores p50/p95/p99 (origin wall clock carried
 in the Zenoh attachment), per-stage latency (``e2e_ms_p95`` of each service's status; the benchmark
 itself subscribes only to the small ``odom_pose`` and ``paths_scores`` unless ``--observe-all``, so it
@@ -40,6 +43,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="out/bench_pipeline", help="logs of the services go to OUT/logs")
     p.add_argument("--services", default=None, help="comma-separated subset (default: the whole pipeline)")
     p.add_argument("--sample", type=float, default=1.0, help="CPU/RSS sampling period, s")
+    p.add_argument("--pass-gap", type=float, default=2.0, metavar="S",
+                   help="stamp gap between passes of the looped recording (> the odometry's gap_reset_s: "
+                        "it resets instead of registering the track's start against its end)")
     p.add_argument("--observe-all", action="store_true",
                    help="also measure the big outputs here (grid, clouds, cubes): each one is one more copy "
                         "of every frame for its publisher to send, which loads the pipeline measured")
@@ -74,7 +80,7 @@ class LoopFeeder:
     """Publishes the recording's sensor frames at their recorded timing for ``seconds``, looping with
     seq/stamp offsets; each put carries the send wall clock as origin (common.service.pack_origin)."""
 
-    def __init__(self, recording: str | Path, seconds: float, robot: str = "r1"):
+    def __init__(self, recording: str | Path, seconds: float, robot: str = "r1", pass_gap_s: float = 2.0):
         from common.codec import decode
         from common.keys import TOPICS, Keys
         from deploy.pipeline_run import INPUT_TOPICS
@@ -92,6 +98,7 @@ class LoopFeeder:
         self.period_s = (self.frames[-1][1] - t0) / 1e9
         n_scans = sum(1 for k, _, _ in self.frames if k.endswith("/lidar/scan"))
         self.pass_s = self.period_s + (self.period_s / max(n_scans - 1, 1))  # one sweep after the last
+        self.pass_gap_s = float(pass_gap_s)  # in the stamps only, the wall-clock pace has no gap
         self.dseq = max(seqs) + 1
         self.frames = [(k, (t - t0) / 1e9, d) for k, t, d in self.frames]
         self.seconds = seconds
@@ -122,7 +129,7 @@ class LoopFeeder:
                     else:
                         st.late_ms_max = max(st.late_ms_max, -wait * 1e3)
                     payload = data if st.passes == 0 else retimed(data, st.passes * self.dseq,
-                                                                  int(round(st.passes * self.pass_s * 1e9)))
+                                                                  int(round(st.passes * (self.pass_s + self.pass_gap_s) * 1e9)))
                     pubs[key].put(payload, attachment=pack_origin(time.time_ns()))
                     st.sent[key] += 1
                 st.passes += 1
@@ -162,7 +169,7 @@ def main(args: argparse.Namespace) -> int:
     seconds = args.soak or args.seconds
     recording = Path(args.recording) if args.recording else scenario_recording(
         args.scenario, args.seed, args.scenario_seconds, args.cache, lidar_rate_hz=args.rate)
-    feeder = LoopFeeder(recording, seconds)
+    feeder = LoopFeeder(recording, seconds, pass_gap_s=args.pass_gap)
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
