@@ -157,6 +157,21 @@ def per_minute(latencies_ms: list[float], resources: dict, seconds: float) -> li
     return out
 
 
+def windows(at_s: list[float], latencies_ms: list[float], width_s: float = 5.0) -> list[dict]:
+    """Latency p50/p95/max per ``width_s`` window of arrival time: where in the run the tail comes from."""
+    at, lat = np.asarray(at_s), np.asarray(latencies_ms)
+    out = []
+    if not at.size:
+        return out
+    for k in range(int(at.max() // width_s) + 1):
+        m = (at >= k * width_s) & (at < (k + 1) * width_s)
+        if m.any():
+            v = lat[m]
+            out.append({"t_s": k * width_s, "n": int(m.sum()), "p50": round(float(np.median(v)), 1),
+                        "p95": round(float(np.percentile(v, 95)), 1), "max": round(float(v.max()), 1)})
+    return out
+
+
 def main(args: argparse.Namespace) -> int:
     import socket
 
@@ -213,6 +228,7 @@ def main(args: argparse.Namespace) -> int:
         "rss_mb_max": max((p["rss_mb_max"] or 0) for p in procs.values()) if procs else None,
         "processes": procs, "restarts": r.restarts, "crashed": r.crashed,
     }
+    result["latency_ms_windows"] = windows(r.latency_by_stamp_at_s.get(last, []), lat)
     if args.soak:
         result["per_minute"] = per_minute(lat, r.resources, seconds)
     print(f"rate={args.rate:g} Hz scans_in={scans_in} scores_out={result['scores_out']} ({last}={result['last_stage_out']}) "

@@ -48,6 +48,7 @@ class RunResult:
     counts: dict[str, int] = field(default_factory=dict)  # output topic -> samples seen
     latency_ms: dict[str, list[float]] = field(default_factory=dict)  # output topic -> latency by origin attachment
     latency_by_stamp_ms: dict[str, list[float]] = field(default_factory=dict)  # output topic -> scan->output by stamp
+    latency_by_stamp_at_s: dict[str, list[float]] = field(default_factory=dict)  # ... when each arrived (s since start)
     status: dict[str, dict] = field(default_factory=dict)  # service -> its status reply at the end
     launcher: dict[str, Any] = field(default_factory=dict)
     resources: dict[str, list[tuple[float, float, float]]] = field(default_factory=dict)  # name -> (t_s, cpu %, rss MB)
@@ -90,6 +91,8 @@ class _Latency:
         self.counts: dict[str, int] = defaultdict(int)
         self.lat: dict[str, list[float]] = defaultdict(list)
         self.by_stamp: dict[str, list[float]] = defaultdict(list)
+        self.by_stamp_at: dict[str, list[float]] = defaultdict(list)  # arrival, s after this monitor started
+        t_origin = time.time_ns()
         self.scan_arrival: dict[int, int] = {}
         self.seen: dict[str, set] = defaultdict(set)
         self.last_t = time.monotonic()  # last scan-driven output (not the timer-driven ones)
@@ -120,6 +123,7 @@ class _Latency:
                 if st is not None and st not in self.seen[t] and st in self.scan_arrival:
                     self.seen[t].add(st)
                     self.by_stamp[t].append((now - self.scan_arrival[st]) / 1e6)
+                    self.by_stamp_at[t].append((now - t_origin) / 1e9)
             self.subs.append(session.declare_subscriber(keys.topic(t), zenoh.handlers.Callback(cb, indirect=False)))
 
     def close(self) -> None:
@@ -271,6 +275,7 @@ def run_pipeline(recording: str | Path, out_dir: str | Path, *, endpoint: str, r
             latency.close()
             result.counts, result.latency_ms = dict(latency.counts), dict(latency.lat)
             result.latency_by_stamp_ms = dict(latency.by_stamp)
+            result.latency_by_stamp_at_s = dict(latency.by_stamp_at)
         if recorder is not None:
             result.record = recorder.stop()
         if session is not None:
