@@ -68,17 +68,24 @@ def test_the_rate_limit_holds_a_grid_back_for_the_timer_and_a_pose_only_change_w
     assert len(pub.sent) == 1
     r.inbox.push("map_update", encode(update(ground[:10], 2400.0, seq=1)), 101)
     _drain(r)
-    assert len(pub.sent) == 1 and svc.deferred == 1  # 1 ms after the last grid: too early at 10 Hz
+    assert len(pub.sent) == 2 and svc.deferred == 0  # 1 ms after the last grid: a burst of two is allowed
+    r.inbox.push("map_update", encode(update(ground[10:20], 2400.0, seq=2)), 102)
+    _drain(r)
+    assert len(pub.sent) == 2 and svc.deferred == 1  # a third at once would exceed 10 Hz: the timer's
     svc.on_tick()
-    assert len(pub.sent) == 1
-    time.sleep(0.06)  # half a period early is allowed
+    assert len(pub.sent) == 2
+    time.sleep(0.11)
     svc.on_tick()
-    assert len(pub.sent) == 2 and not svc.map_pending
+    assert len(pub.sent) == 3 and not svc.map_pending
+    time.sleep(0.1)  # the rate limit allows a grid again; now only the pose-only rule can hold one back
+    r.inbox.push("map_update", encode(update(ground[20:30], 2400.0, seq=3)), 103)
+    _drain(r)
+    assert len(pub.sent) == 4
     r.inbox.push("odom_pose", encode(_pose(0.5, 1)), 2)
     _drain(r)
     svc.on_tick()
-    assert len(pub.sent) == 2  # a map update came < 1/max_hz ago: it would carry the new pose
+    assert len(pub.sent) == 4  # a map update came < 1/max_hz ago: it would carry the new pose
     time.sleep(0.12)
     svc.on_tick()
-    assert len(pub.sent) == 3
+    assert len(pub.sent) == 5
     assert decode(pub.sent[-1][0], Grid).robot_xy_yaw[0] == 0.5

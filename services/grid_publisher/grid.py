@@ -282,7 +282,8 @@ class GridSettings:
     unknown_kg_m2: float = 250.0
     ground_tol_m: float | None = None  # fixed ground band (m); None: adaptive per tile, see ground_band()
     max_ground_tol_m: float = 0.35     # cap of the adaptive band
-    ground_refit_s: float = 2.0        # dirty ground tiles are refitted at most this often (the ground changes slowly)
+    ground_refit_s: float = 2.0        # dirty ground tiles are queued for a refit at most this often (the ground changes slowly)
+    ground_refit_tiles: int = 4        # ... and at most this many queued tiles, nearest the robot first, are refitted per build
     min_hits: int = 1
     incremental: bool = True           # False: every build recomputes the window from all voxels (the reference)
     ground: GroundSettings = field(default_factory=GroundSettings)
@@ -356,6 +357,7 @@ class GridBuilder:
         self._dirty: set[tuple[int, int]] | None = None  # None = refit every tile
         self._all_dirty = True
         self._last_refit = -1e18
+        self._refit_queue: set[tuple[int, int]] = set()  # dirty tiles due for a refit, a few per build
         # incremental state
         self.world = _WorldLayers(self.s.unknown_kg_m2)
         self._rebuild = True                      # next build recomputes every cell
@@ -425,24 +427,46 @@ class GridBuilder:
         """Every voxel's ijk in key order (O(map): for a refit of every tile, or a prune)."""
         return self.store.col("ijk_")[self.store.key_order()]
 
-    def _refit_ground(self) -> None:
+    def _refit_ground(self, robot_xy: np.ndarray | None = None) -> None:
+        """Refit ground planes: tiles never seen at once; the other dirty tiles every
+        ``ground_refit_s``, queued and refitted ``ground_refit_tiles`` per build, nearest to
+        ``robot_xy`` first. (Refitting every dirty tile in one build — ~200 of them, one RANSAC each,
+        then every cell of the tiles whose plane moved — made one build per period take ~350 ms
+        alone where the others take ~20, and that build's wait was the pipeline's latency tail.)"""
         vs = self.store.voxel_size_m
-        now = time.monotonic()
-        if not self._all_dirty and now - self._last_refit < self.s.ground_refit_s:
-            new_tiles = {t for t in (self._dirty or ()) if t not in self.ground.level}
-            if new_tiles:  # tiles never seen get a plane at once; the others wait for the period
-                self._refit_tiles(self._tile_ijk(new_tiles), new_tiles)
-                self._dirty -= new_tiles
-            return
-        self._last_refit = now
         if self._all_dirty:
             ijk = self._all_ijk()
             low = ijk[_lowest_of_sorted(ijk)]
             self.ground.refit((low + 0.5) * vs, None)
-        elif self._dirty:
-            self._refit_tiles(self._tile_ijk(self._dirty), set(self._dirty))
-        self._all_dirty = False
-        self._dirty = set()
+            self._all_dirty = False
+            self._dirty, self._refit_queue = set(), set()
+            self._last_refit = time.monotonic()
+            return
+        dirty = self._dirty or set()
+        new_tiles = {t for t in dirty if t not in self.ground.level}
+        if new_tiles:  # tiles never seen get a plane at once
+            self._refit_tiles(self._tile_ijk(new_tiles), new_tiles)
+            dirty -= new_tiles
+            self._refit_queue -= new_tiles
+        now = time.monotonic()
+        if dirty and now - self._last_refit >= self.s.ground_refit_s:
+            self._last_refit = now
+            self._refit_queue |= dirty
+            dirty = set()
+        self._dirty = dirty
+        if not self._refit_queue:
+            return
+        take = sorted(self._refit_queue)
+        n = max(1, int(self.s.ground_refit_tiles))
+        if len(take) > n:
+            t = self.ground.s.tile_m
+            c = np.array(take, np.float64) * t + 0.5 * t
+            xy = np.zeros(2) if robot_xy is None else np.asarray(robot_xy, np.float64)
+            near = np.argsort(((c - xy) ** 2).sum(axis=1), kind="stable")[:n]
+            take = [take[i] for i in near]
+        tiles = set(take)
+        self._refit_tiles(self._tile_ijk(tiles), tiles)
+        self._refit_queue -= tiles
 
     def _tile_ijk(self, tiles: set[tuple[int, int]]) -> np.ndarray:
         """The voxels (ijk, key order) whose centres lie in ``tiles``, found by key ranges — one
@@ -610,7 +634,7 @@ class GridBuilder:
             return origin, empty_layers(n, n, self.s.unknown_kg_m2)
         before = dict(self.ground.planes)
         version = self.ground.version
-        self._refit_ground()
+        self._refit_ground(robot_xy)
         if not self.s.incremental:
             return self.full_layers(robot_xy)
         changed_tiles: set[int] = set()

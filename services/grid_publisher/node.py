@@ -6,7 +6,7 @@ Inputs: ``map_update`` (lossless FIFO; each MapUpdate is applied to the local vo
 ``T_world_lidar``). Publishing is event-driven: once a MapUpdate is applied and no other one is
 waiting in the input queue, the grid is built (incrementally, ``grid.py``) and published at once,
 so every map update queued meanwhile is coalesced into that one build; at most ``max_hz`` grids a
-second (default 10; a late grid may come early by half a period). A map update the rate limit
+second on average (default 10; a burst of two is allowed, for jitter). A map update the rate limit
 held back, and a pose-only change (the robot moved, no map update for 1/max_hz), are published by
 the timer (``tick_hz``, default 5·max_hz); an unchanged grid is republished once per
 ``idle_republish_s``. A grid carries the origin (latency attachment) of the newest input it reflects.
@@ -147,9 +147,12 @@ class GridPublisher(Service):
                          self.name, n, self.keep_radius_m)
 
     def _may_publish(self, now: float) -> bool:
-        """Rate limit: at most max_hz grids a second on average, one may come half a period early."""
-        period = 1.0 / self.max_hz
-        return now >= self._tat - 0.5 * period
+        """Rate limit (GCRA): at most max_hz grids a second on average, with a burst of two allowed,
+        so that map updates arriving at about max_hz with jitter are each built at once. (Allowing
+        only half a period early held back every update that came < 50 ms after the previous grid at
+        10 Hz: a 50 ms wait, then a build behind the next one; the 10 Hz pipeline's scan->scores
+        latency fell from p50 150 to 90 ms when that wait went away.)"""
+        return now >= self._tat - 1.0 / self.max_hz
 
     def on_frame(self, input_name: str, frame) -> None:
         if input_name == "map_update":
