@@ -27,7 +27,6 @@ class GroundSettings:
     borrow_rings: int = 2
     seed: int = 0
     refit_change: float = 0.1       # a dirty tile is refitted when its column count changed by this fraction
-    keep_within_m: float = 0.02     # a refitted plane within this of the old one at the tile's corners keeps the old one
 
 
 def lowest_per_column(ijk: np.ndarray) -> np.ndarray:
@@ -102,8 +101,8 @@ class GroundModel:
             self.fits += 1
             if plane is None:
                 self.fitted.pop(t, None)
-            elif not self._same_ground(t, self.fitted.get(t), plane):
-                self.fitted[t] = plane  # (a plane that barely moved is kept: every cell of its tile would be recomputed)
+            else:
+                self.fitted[t] = plane
             self.level[t] = float(np.percentile(pts[:, 2], 10))
         for t in list(self.level):  # tiles whose voxels are all gone
             if t not in present and (tiles is None or t in tiles):
@@ -112,17 +111,6 @@ class GroundModel:
                 self.columns.pop(t, None)
         self._resolve()
         self.version += 1
-
-    def _same_ground(self, t: tuple[int, int], old: np.ndarray | None, new: np.ndarray) -> bool:
-        """True when ``new`` gives heights within ``keep_within_m`` of ``old`` at tile ``t``'s corners."""
-        if old is None:
-            return False
-        m = self.s.tile_m
-        x = np.array([t[0], t[0] + 1, t[0], t[0] + 1], np.float64) * m
-        y = np.array([t[1], t[1], t[1] + 1, t[1] + 1], np.float64) * m
-        z_old = -(old[0] * x + old[1] * y + old[3]) / old[2]
-        z_new = -(new[0] * x + new[1] * y + new[3]) / new[2]
-        return bool(np.abs(z_new - z_old).max() < self.s.keep_within_m)
 
     def _resolve(self) -> None:
         self.planes = {}
