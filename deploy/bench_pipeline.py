@@ -4,16 +4,18 @@
 
 A park scenario recorded at ``--rate`` Hz (generated once and cached) is fed to all services (each
 its own process, launched as by ``tta up``) at its recorded timing, looped with seq and stamp_ns
-shifted each pass so that every frame is new to the pipeline. The drive restarts at the track's start,
-a jump no real robot makes, so each pass's stamps also skip ``--pass-gap`` s (default 2, beyond the
-odometry's ``gap_reset_s``): the odometry sees a sensor gap and resets, as it would after a real one.
-Without it, it registered the track's start against the map of its end, wrongly, and that map's
-overlapping copies made every pass slower (29 → 33 → 42 ms a scan over three passes, alone). Reported: scans in, scores out, drops/skips/rejects
-per stage (status counters), end-to-end latency scan→scores p50/p95/p99 (origin wall clock carried
-in the Zenoh attachment), per-stage latency (``e2e_ms_p95`` of each service's status; the benchmark
-itself subscribes only to the small ``odom_pose`` and ``paths_scores`` unless ``--observe-all``, so it
-does not add a copy of every grid and cloud to the load it measures), CPU % and RSS MB per process over time (one sample
-per ``--sample`` s), and, for soaks, latency p95 and RSS per minute (flat = no leak, no backlog).
+shifted each pass so that every frame is new to the pipeline. The drive restarts at the track's
+start, a jump no real robot makes, so each pass's stamps also skip ``--pass-gap`` s (default 2,
+beyond the odometry's ``gap_reset_s``): the odometry sees a sensor gap and resets, as it would after
+a real one. Without it, it registered the track's start against the map of its end, wrongly, and
+that map's overlapping copies made every pass slower (29 → 33 → 42 ms a scan over three passes).
+
+Reported: scans in, scores out, drops/skips/rejects per stage (status counters), end-to-end latency
+scan→scores p50/p95/p99 overall and per 5 s window, per-stage latency (``e2e_ms_p95`` of each
+service's status: the benchmark itself subscribes only to the small ``odom_pose`` and
+``paths_scores`` unless ``--observe-all``, so it does not add a copy of every grid and cloud to the
+load it measures), CPU % and RSS MB per process over time (one sample per ``--sample`` s), and, for
+soaks, latency p95 and RSS per minute (flat = no leak, no backlog).
 JSON keys: ``rate_hz``, ``scans_in``, ``scores_out``, ``dropped``, ``latency_ms: {p50, p95, p99}``,
 ``rss_mb_max`` and the details.
 """
