@@ -120,3 +120,32 @@ def test_the_voxel_store_matches_a_dictionary_of_voxels_over_random_updates_and_
         got = {tuple(v): (float(d), float(p), int(c), int(h)) for v, d, p, c, h in
                zip(st.ijk().tolist(), st.density_max, st.p_plants, st.class_id, st.hits, strict=True)}
         assert got == ref
+
+
+def test_dirty_ground_tiles_are_refitted_a_few_per_build_nearest_the_robot_first():
+    """A refit of every dirty tile at once made one build in ~20 take ~350 ms in the pipeline; the
+    queued tiles are refitted ``ground_refit_tiles`` per build, nearest the robot first, until none
+    is left, and the layers stay exactly the full build's all along."""
+    rng = np.random.default_rng(3)
+    b = GridBuilder(GridSettings(size_m=8.0, ground_refit_s=0.0, ground_refit_tiles=2,
+                                 ground=GroundSettings(tile_m=2.0, min_columns=15)))
+    field = _field(rng, -6, 6, -6, 6, 0.1)
+    sparse = field[(field[:, 0] % 3 == 0)]  # a third of the columns first: every tile then gains many
+    b.apply(_update(rng, sparse, 0, 0.1))
+    b.build(np.zeros(2))
+    n_tiles = len(b.ground.columns)
+    assert n_tiles == 36
+    before = dict(b.ground.columns)
+    b.apply(_update(rng, field[(field[:, 0] % 3 != 0)], 1, 0.1))
+    fits = b.ground.fits
+    _assert_same(b, np.zeros(2))
+    refitted = {t for t, n in b.ground.columns.items() if n != before[t]}
+    assert b.ground.fits - fits == 2 and refitted <= {(-1, -1), (-1, 0), (0, -1), (0, 0)}  # the 4 around (0, 0)
+    builds = 1
+    while b._refit_queue:
+        fits = b.ground.fits
+        _assert_same(b, np.zeros(2))
+        assert b.ground.fits - fits <= 2
+        builds += 1
+    assert builds == n_tiles // 2
+    assert all(b.ground.columns[t] != before[t] for t in before)  # every tile got its refit
