@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from common import frames as F
-from common.codec import FrameError, decode, encode
+from common.codec import FrameError, _zero_copy_body, decode, encode
 from common.geometry import make_T, rot_rpy
 
 finite32 = st.floats(-1e4, 1e4, width=32, allow_nan=False, allow_infinity=False)
@@ -175,6 +175,8 @@ def test_frame_round_trips_through_codec(model, data):
     back = decode(payload, model, robot=frame.robot)
     assert_same(frame, back)
     assert encode(back) == payload  # re-encoding is byte-identical
+    # a valid frame takes the zero-copy path (its fallback would hide a bug there behind a slower path)
+    assert _zero_copy_body(payload, (model,)) is not None
 
 
 def scan(n=10, **kw):
