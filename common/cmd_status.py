@@ -13,8 +13,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def query_status(session, keys, timeout: float = 2.0) -> tuple[list[str], dict[str, dict]]:
     """(live service names, service -> status dict) for one robot.
 
-    A fresh session needs a moment to learn the routes to remote queryables: retry until
-    something answers or ``timeout`` passes.
+    A fresh session learns the routes to the services one by one (a peer meets the others through
+    the router's gossip), so the first wildcard query may reach only some of them: ask again, keeping
+    every answer, until two rounds see the same live services and the same answers, or ``timeout``
+    passes. (Returning at the first answer printed one service of six under load.)
     """
     import time
 
@@ -22,10 +24,17 @@ def query_status(session, keys, timeout: float = 2.0) -> tuple[list[str], dict[s
 
     deadline = time.monotonic() + timeout
     wait_connected(session, timeout)
+    live: set[str] = set()
+    status: dict[str, dict] = {}
+    previous = None
     while True:
-        names, status = _query_once(session, keys, max(0.5, min(1.0, deadline - time.monotonic())))
-        if names or time.monotonic() >= deadline:
-            return names, status
+        names, got = _query_once(session, keys, max(0.5, min(1.0, deadline - time.monotonic())))
+        live.update(names)
+        status.update(got)
+        seen = (names, sorted(got))
+        if (names and seen == previous) or time.monotonic() >= deadline:
+            return sorted(live | set(status)), status
+        previous = seen
         time.sleep(0.2)
 
 
