@@ -131,6 +131,46 @@ def test_bad_clouds_are_rejected_and_leave_the_map_untouched():
     assert k.counters.accepted == 1 and sum(k.counters.rejected.values()) == 6
 
 
+@pytest.mark.parametrize("buffer_min", [32, 600, 10**9])
+def test_the_key_index_with_its_side_buffer_matches_a_dictionary_of_voxels(buffer_min):
+    """New voxels go to a side index merged into the main one now and then; inserts, lookups,
+    removals, evictions and box queries must see one map whatever was merged when."""
+    rng = np.random.default_rng(4)
+    m = VoxelMap(0.1, C)
+    m.BUFFER_MIN = buffer_min  # 32: merged at almost every cloud; 10**9: only when a read needs it
+    model: dict[int, list] = {}  # key -> [hits, dmax]
+    buffered_lookups = 0
+    for step in range(60):
+        pts = rng.integers(-40, 40, (rng.integers(1, 200), 3)) * 0.1 + 0.05
+        dens = rng.random(len(pts)).astype(np.float32) * 100
+        d = aggregate(pts, dens, np.full(len(pts), 0.5, np.float32), np.full((len(pts), C), 1.0 / C, np.float32),
+                      np.ones(len(pts), bool), step, 0.1)
+        m.apply(d)
+        for k, n, mx in zip(d.keys.tolist(), d.count.tolist(), d.dmax.tolist(), strict=True):
+            h, old = model.get(k, [0, 0.0])
+            model[k] = [h + n, max(old, mx)]
+        if step % 7 == 3:  # remove a few present and absent keys
+            gone = m.remove(np.array(rng.choice(list(model), 5).tolist() + [pack_ijk(np.array([[99, 99, 99]]))[0]]))
+            for k in gone.tolist():
+                model.pop(k)
+        if step % 11 == 5:
+            gone = m.evict(np.array([1.0, -1.0]), 3.0, None, None)
+            for k in gone.tolist():
+                model.pop(k)
+        assert len(m) == len(model)
+        probe = np.unique(np.concatenate([np.array(list(model), np.int64)[: 50], pack_ijk(rng.integers(-40, 40, (20, 3)))]))
+        buffered_lookups += len(m._bk) > 0
+        v = m.lookup(probe, assume_unique=True)
+        got = {int(k): (int(h), float(x)) for k, h, x in zip(pack_ijk(v.ijk), v.hits, v.density_max_kg_m2, strict=True)}
+        assert got == {k: (model[k][0], np.float32(model[k][1]).item()) for k in probe.tolist() if k in model}
+    assert buffered_lookups > 0  # lookups did see keys still in the side index
+    assert m.keys.tolist() == sorted(model) and len(m._bk) == 0
+    box = m.in_box(np.array([-1.0, -1.0, -1.0]), np.array([1.0, 1.0, 1.0]))
+    ijk = unpack_keys(np.array(sorted(model), np.int64))
+    inside = ((ijk >= -10) & (ijk <= 10)).all(axis=1)
+    assert pack_ijk(box.ijk).tolist() == np.array(sorted(model), np.int64)[inside].tolist()
+
+
 def test_eviction_by_radius_keeps_memory_bounded_over_a_long_drive():
     k = keeper(radius_m=10.0, evict_every_s=0.5)
     rng = np.random.default_rng(0)

@@ -12,7 +12,10 @@ Voxel ``ijk = floor(p / voxel_size_m)`` (world metres) is packed into one int64 
 - ``last_seen_ns`` — stamp of the last cloud that hit it.
 
 Storage: columns indexed by slot (grown by doubling, freed slots reused) and a sorted key index
-(``keys`` int64 + ``slots`` int32) merged with ``searchsorted``/``np.insert``. One cloud becomes a
+(``keys`` int64 + ``slots`` int32) searched with ``searchsorted``. New voxels go into a small sorted
+side index that is merged into the main one when it outgrows 1/8 of it (at least ``BUFFER_MIN``), so
+a cloud costs O(cloud · log map), amortised, instead of an ``np.insert`` of the whole index per cloud
+(at the 1.7 M voxels of a full 60 m map, that copy was paid ten times a second). One cloud becomes a
 :class:`VoxelDelta` (:func:`aggregate`: sort + ``reduceat``), which is what the store logs and what
 :meth:`VoxelMap.apply` folds in — replaying the same deltas gives the same map.
 """
@@ -146,16 +149,59 @@ class VoxelMap:
         self.voxel_size_m = float(voxel_size_m)
         self.n_classes = int(n_classes)
         self.clamp = float(logodds_clamp)
-        self.keys = np.zeros(0, np.int64)  # sorted
-        self.slots = np.zeros(0, np.int32)
+        self._mk = np.zeros(0, np.int64)  # main index: sorted keys ...
+        self._ms = np.zeros(0, np.int32)  # ... and their slots
+        self._bk = np.zeros(0, np.int64)  # side index of recent inserts (sorted, disjoint from the main one)
+        self._bs = np.zeros(0, np.int32)
         self._cols = {k: np.zeros(capacity, t) for k, t in self.COLUMNS.items()}
         self._cols["class_score"] = np.zeros((capacity, self.n_classes), np.float32)
         self._free = np.zeros(0, np.int32)
         self._used = 0  # slots [0, _used) have been handed out at least once
 
+    #: the side index is merged once it holds more than max(BUFFER_MIN, main / 8) keys
+    BUFFER_MIN = 1 << 16
+
+    # the key index ----------------------------------------------------------------------------
+    @property
+    def keys(self) -> np.ndarray:
+        """Sorted keys of every voxel (merges the side index first)."""
+        self._merge()
+        return self._mk
+
+    @property
+    def slots(self) -> np.ndarray:
+        """Slots of :attr:`keys`, in the same order."""
+        self._merge()
+        return self._ms
+
+    def _merge(self) -> None:
+        B = len(self._bk)
+        if not B:
+            return
+        dest = np.searchsorted(self._mk, self._bk) + np.arange(B)
+        n = len(self._mk) + B
+        keys, slots = np.empty(n, np.int64), np.empty(n, np.int32)
+        main = np.ones(n, bool)
+        main[dest] = False
+        keys[dest], slots[dest] = self._bk, self._bs
+        keys[main], slots[main] = self._mk, self._ms
+        self._mk, self._ms = keys, slots
+        self._bk, self._bs = np.zeros(0, np.int64), np.zeros(0, np.int32)
+
+    def _find(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(found, slot) of sorted unique keys ``u``: in the main or the side index."""
+        slot = np.full(len(u), -1, np.int32)
+        for keys, slots in ((self._mk, self._ms), (self._bk, self._bs)):
+            if not len(keys):
+                continue
+            pos = np.minimum(np.searchsorted(keys, u), len(keys) - 1)
+            hit = keys[pos] == u
+            slot[hit] = slots[pos[hit]]
+        return slot >= 0, slot
+
     # sizes ------------------------------------------------------------------------------------
     def __len__(self) -> int:
-        return len(self.keys)
+        return len(self._mk) + len(self._bk)
 
     @property
     def capacity(self) -> int:
@@ -170,7 +216,8 @@ class VoxelMap:
     @property
     def nbytes(self) -> int:
         """Bytes held by the map's arrays (allocated capacity included)."""
-        return int(sum(a.nbytes for a in self._cols.values()) + self.keys.nbytes + self.slots.nbytes + self._free.nbytes)
+        return int(sum(a.nbytes for a in self._cols.values()) + self._mk.nbytes + self._ms.nbytes + self._bk.nbytes
+                   + self._bs.nbytes + self._free.nbytes)
 
     # slots ------------------------------------------------------------------------------------
     def _grow(self, need: int) -> None:
@@ -202,18 +249,16 @@ class VoxelMap:
         if len(delta) == 0:
             return
         u = delta.keys
-        pos = np.searchsorted(self.keys, u)
-        found = np.zeros(len(u), bool)
-        inside = pos < len(self.keys)
-        found[inside] = self.keys[pos[inside]] == u[inside]
-        slot = np.empty(len(u), np.int32)
-        slot[found] = self.slots[pos[found]]
+        found, slot = self._find(u)
         new = ~found
         if new.any():
             new_slots = self._alloc(int(new.sum()))
             slot[new] = new_slots
-            self.keys = np.insert(self.keys, pos[new], u[new])
-            self.slots = np.insert(self.slots, pos[new], new_slots)
+            pos = np.searchsorted(self._bk, u[new])
+            self._bk = np.insert(self._bk, pos, u[new])
+            self._bs = np.insert(self._bs, pos, new_slots)
+            if len(self._bk) > max(self.BUFFER_MIN, len(self._mk) // 8):
+                self._merge()
         c = self._cols
         h_old = c["hits"][slot]
         h_new = h_old + delta.count
@@ -227,8 +272,9 @@ class VoxelMap:
     def remove(self, keys: np.ndarray) -> np.ndarray:
         """Remove ``keys`` (those present); returns the keys removed."""
         keys = np.asarray(keys, np.int64)
-        if len(keys) == 0 or len(self.keys) == 0:
+        if len(keys) == 0 or len(self) == 0:
             return np.zeros(0, np.int64)
+        self._merge()
         pos = np.searchsorted(self.keys, keys)
         inside = pos < len(self.keys)
         hit = np.zeros(len(keys), bool)
@@ -238,15 +284,16 @@ class VoxelMap:
         self._free = np.concatenate([self._free, self.slots[idx]])
         keep = np.ones(len(self.keys), bool)
         keep[idx] = False
-        self.keys, self.slots = self.keys[keep], self.slots[keep]
+        self._mk, self._ms = self._mk[keep], self._ms[keep]
         return removed
 
     def evict(self, center_xy: np.ndarray | None, radius_m: float | None, now_ns: int | None,
               horizon_s: float | None) -> np.ndarray:
         """Remove the voxels farther than ``radius_m`` (horizontal, voxel centre, metres) from
         ``center_xy`` or last seen more than ``horizon_s`` before ``now_ns``; returns their keys."""
-        if len(self.keys) == 0:
+        if len(self) == 0:
             return np.zeros(0, np.int64)
+        self._merge()
         bad = np.zeros(len(self.keys), bool)
         if center_xy is not None and radius_m:
             k = self.keys
@@ -259,7 +306,7 @@ class VoxelMap:
             return np.zeros(0, np.int64)
         removed = self.keys[bad]
         self._free = np.concatenate([self._free, self.slots[bad]])
-        self.keys, self.slots = self.keys[~bad], self.slots[~bad]
+        self._mk, self._ms = self._mk[~bad], self._ms[~bad]
         return removed
 
     # reads ------------------------------------------------------------------------------------
@@ -269,11 +316,8 @@ class VoxelMap:
         keys = np.asarray(keys, np.int64)
         if not assume_unique:
             keys = np.unique(keys)
-        pos = np.searchsorted(self.keys, keys)
-        inside = pos < len(self.keys)
-        hit = np.zeros(len(keys), bool)
-        hit[inside] = self.keys[pos[inside]] == keys[inside]
-        return self._view(pos[hit])
+        found, slot = self._find(keys)
+        return self._view(keys[found], slot[found])
 
     def in_box(self, lo_m: np.ndarray, hi_m: np.ndarray) -> VoxelView:
         """Voxels whose index lies in the world box [lo_m, hi_m] (metres, inclusive of touched voxels)."""
@@ -286,17 +330,18 @@ class VoxelMap:
         j = ((k >> BITS) & MASK) - BIAS
         z = (k & MASK) - BIAS
         m = (j >= lo[1]) & (j <= hi[1]) & (z >= lo[2]) & (z <= hi[2])
-        return self._view(a + np.flatnonzero(m))
+        idx = a + np.flatnonzero(m)
+        return self._view(self._mk[idx], self._ms[idx])
 
     def everything(self) -> VoxelView:
-        return self._view(np.arange(len(self.keys)))
+        return self._view(self.keys, self.slots)
 
-    def _view(self, idx: np.ndarray) -> VoxelView:
-        s = self.slots[idx]
+    def _view(self, keys: np.ndarray, s: np.ndarray) -> VoxelView:
+        """The voxels of ``keys`` (sorted) held in slots ``s``."""
         c = self._cols
         score = c["class_score"][s]
         cls = np.where(score.sum(axis=1) > 0, np.argmax(score, axis=1), UNKNOWN_CLASS).astype(np.uint8)
-        return VoxelView(ijk=unpack_keys(self.keys[idx]), hits=c["hits"][s].copy(), density_max_kg_m2=c["dmax"][s].copy(),
+        return VoxelView(ijk=unpack_keys(keys), hits=c["hits"][s].copy(), density_max_kg_m2=c["dmax"][s].copy(),
                          density_mean_kg_m2=c["dmean"][s].copy(), p_plants=sigmoid(c["logodds"][s]).astype(np.float32),
                          class_id=cls, last_seen_ns=c["last_seen"][s].copy())
 
@@ -314,8 +359,8 @@ class VoxelMap:
         n_classes = state["class_score"].shape[1]
         n = len(state["keys"])
         m = cls(voxel_size_m, n_classes, logodds_clamp, capacity=max(n, 1 << 14))
-        m.keys = np.array(state["keys"], np.int64)
-        m.slots = np.arange(n, dtype=np.int32)
+        m._mk = np.array(state["keys"], np.int64)
+        m._ms = np.arange(n, dtype=np.int32)
         for k in m._cols:
             m._cols[k][:n] = state[k]
         m._used = n
