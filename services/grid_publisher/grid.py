@@ -102,6 +102,11 @@ class VoxelStore:
         """Physical array ``name`` (slots [0, _n), dead ones included; no merge)."""
         return self._a[name][:self._n]
 
+    def live_ijk(self) -> np.ndarray:
+        """(M, 3) ijk of the live voxels in slot order (no merge, no sort)."""
+        ijk = self._a["ijk_"][:self._n]
+        return ijk if self._live == self._n else ijk[self._alive[:self._n]]
+
     def key_order(self) -> np.ndarray:
         """Slots of the live voxels in key order (a merge of the main run and the buffer; O(map))."""
         ma = np.flatnonzero(self._alive[:self._m]) if self._live < self._m + len(self._bk) else np.arange(self._m)
@@ -409,7 +414,7 @@ class GridBuilder:
         st = self.store
         if not len(st) or st.voxel_size_m is None:
             return 0
-        ijk = self._all_ijk()
+        ijk = st.live_ijk()  # any order: the eviction sorts what it removes
         vs = st.voxel_size_m
         dx = (ijk[:, 0] + 0.5) * vs - float(center_xy[0])
         dy = (ijk[:, 1] + 0.5) * vs - float(center_xy[1])
@@ -424,7 +429,7 @@ class GridBuilder:
         return len(far)
 
     def _all_ijk(self) -> np.ndarray:
-        """Every voxel's ijk in key order (O(map): for a refit of every tile, or a prune)."""
+        """Every voxel's ijk in key order (O(map): for a refit of every tile)."""
         return self.store.col("ijk_")[self.store.key_order()]
 
     def _refit_ground(self, robot_xy: np.ndarray | None = None) -> None:
