@@ -190,6 +190,29 @@ def test_eviction_by_radius_keeps_memory_bounded_over_a_long_drive():
     assert k.map.bytes_per_voxel <= 64 + 12
 
 
+def test_eviction_by_key_ranges_gives_exactly_the_voxels_beyond_the_radius():
+    """evict() finds the circle with one key range per row and tests only a rim exactly: it must
+    evict exactly the voxels whose centre the direct test puts beyond the radius."""
+    rng = np.random.default_rng(8)
+    for trial in range(150):
+        vs = float(rng.choice([0.05, 0.1, 0.2]))
+        m = VoxelMap(vs, C)
+        n = int(rng.integers(0, 2000))
+        ijk = np.unique(np.column_stack([rng.integers(-300, 300, n), rng.integers(-300, 300, n),
+                                         rng.integers(-5, 5, n)]), axis=0)
+        m.apply(aggregate((ijk + 0.5) * vs, np.ones(len(ijk), np.float32), np.full(len(ijk), 0.5, np.float32),
+                          np.full((len(ijk), C), 1.0 / C, np.float32), np.ones(len(ijk), bool), 1, vs))
+        cx, cy = rng.uniform(-30, 30, 2)
+        r = float(rng.choice([rng.uniform(0.01, 40.0), 10.0, 5.05]))
+        keys = m.keys.copy()
+        c = unpack_keys(keys).astype(np.int64)
+        x, y = (c[:, 0] + 0.5) * vs - cx, (c[:, 1] + 0.5) * vs - cy
+        want = keys[x * x + y * y > r * r]
+        gone = m.evict(np.array([cx, cy]), r, None, None)
+        assert gone.tolist() == want.tolist(), trial
+        assert m.keys.tolist() == np.setdiff1d(keys, want).tolist()
+
+
 def test_eviction_by_age_horizon():
     k = keeper(radius_m=0.0, horizon_s=1.0, evict_every_s=0.0)
     k.ingest(cloud([[0.0, 0.0, 0.0]], 20.0, seq=0, stamp_ns=0))

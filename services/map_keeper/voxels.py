@@ -47,6 +47,15 @@ def unpack_keys(keys: np.ndarray) -> np.ndarray:
     return out
 
 
+def _ranges(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """The integers of the half-open ranges [lo[q], hi[q]) (hi >= lo), concatenated."""
+    n = hi - lo
+    tot = int(n.sum())
+    if not tot:
+        return np.zeros(0, np.int64)
+    return np.repeat(lo - np.r_[0, np.cumsum(n)[:-1]], n) + np.arange(tot)
+
+
 def logit(p: np.ndarray) -> np.ndarray:
     return np.log(p / (1.0 - p))
 
@@ -296,10 +305,9 @@ class VoxelMap:
         self._merge()
         bad = np.zeros(len(self.keys), bool)
         if center_xy is not None and radius_m:
-            k = self.keys
-            x = (((k >> (2 * BITS)) & MASK) - BIAS + 0.5) * self.voxel_size_m - float(center_xy[0])
-            y = (((k >> BITS) & MASK) - BIAS + 0.5) * self.voxel_size_m - float(center_xy[1])
-            bad |= x * x + y * y > radius_m * radius_m
+            outside = self._outside_radius(float(center_xy[0]), float(center_xy[1]), float(radius_m))
+            if outside is not None:
+                bad |= outside
         if now_ns is not None and horizon_s:
             bad |= self._cols["last_seen"][self.slots] < now_ns - int(horizon_s * 1e9)
         if not bad.any():
@@ -308,6 +316,45 @@ class VoxelMap:
         self._free = np.concatenate([self._free, self.slots[bad]])
         self._mk, self._ms = self._mk[~bad], self._ms[~bad]
         return removed
+
+    def _far(self, k: np.ndarray, cx: float, cy: float, r: float) -> np.ndarray:
+        """The exact test: voxel centre (horizontal) farther than ``r`` from (cx, cy)."""
+        x = (((k >> (2 * BITS)) & MASK) - BIAS + 0.5) * self.voxel_size_m - cx
+        y = (((k >> BITS) & MASK) - BIAS + 0.5) * self.voxel_size_m - cy
+        return x * x + y * y > r * r
+
+    def _outside_radius(self, cx: float, cy: float, r: float) -> np.ndarray | None:
+        """Mask over the main index of the voxels :meth:`_far` from (cx, cy), or None when there is
+        none. Keys sort by i, then j, so the voxels of row i inside the circle are one key range:
+        per row, the range well inside is kept and the one well outside evicted unseen, and only a
+        rim of two voxels each side gets the exact test. That is O(rows · log map + rim) instead of
+        decoding every key (32–42 ms once a second at 1.4 M voxels), and the same answer."""
+        k, vs = self._mk, self.voxel_size_m
+        i = np.arange(int(np.floor((cx - r) / vs)) - 1, int(np.ceil((cx + r) / vs)) + 2, dtype=np.int64)
+        i = i[(i >= -BIAS) & (i < BIAS)]
+        dx = (i + 0.5) * vs - cx
+        hw = np.sqrt(np.maximum(r * r - dx * dx, 0.0))
+        ja = np.ceil((cy - hw) / vs - 0.5).astype(np.int64)   # first j inside, up to rounding
+        jb = np.floor((cy + hw) / vs - 0.5).astype(np.int64)  # last j inside, up to rounding
+
+        def at(j: np.ndarray, z: int, side: str) -> np.ndarray:
+            ijk = np.stack([i, np.clip(j, -BIAS, BIAS - 1), np.full(len(i), z)], axis=1)
+            return np.searchsorted(k, pack_ijk(ijk), side)
+
+        lo_out, hi_out = at(ja - 2, -BIAS, "left"), at(jb + 2, BIAS - 1, "right")
+        lo_in = np.clip(at(ja + 2, -BIAS, "left"), lo_out, hi_out)
+        hi_in = np.clip(at(jb - 2, BIAS - 1, "right"), lo_in, hi_out)
+        rim = np.concatenate([_ranges(lo_out, lo_in), _ranges(hi_in, hi_out)])
+        rim_kept = rim[~self._far(k[rim], cx, cy, r)]
+        if int((hi_in - lo_in).sum()) + len(rim_kept) == len(k):
+            return None
+        full = hi_in > lo_in
+        mark = np.zeros(len(k) + 1, np.int8)  # +1 at each inner range's start, -1 at its end (disjoint ranges)
+        mark[lo_in[full]] += 1
+        mark[hi_in[full]] -= 1
+        out = np.cumsum(mark[:-1], dtype=np.int8) == 0
+        out[rim_kept] = False
+        return out
 
     # reads ------------------------------------------------------------------------------------
     def lookup(self, keys: np.ndarray, assume_unique: bool = False) -> VoxelView:
