@@ -40,6 +40,7 @@ import numpy as np
 
 from common.codec import FrameError
 from common.frames import MapUpdate
+from common.sorted_keys import concat_ranges, merge_positions
 from services.grid_publisher.ground import GroundModel, GroundSettings
 
 _OFF = 1 << 20
@@ -110,13 +111,10 @@ class VoxelStore:
     def key_order(self) -> np.ndarray:
         """Slots of the live voxels in key order (a merge of the main run and the buffer; O(map))."""
         ma = np.flatnonzero(self._alive[:self._m]) if self._live < self._m + len(self._bk) else np.arange(self._m)
-        B = len(self._bk)
-        if not B:
+        if not len(self._bk):
             return ma
-        dest = np.searchsorted(self._a["keys"][ma], self._bk) + np.arange(B)
-        out = np.empty(len(ma) + B, np.int64)
-        mask = np.ones(len(out), bool)
-        mask[dest] = False
+        dest, mask = merge_positions(self._a["keys"][ma], self._bk)
+        out = np.empty(len(mask), np.int64)
         out[dest] = self._bi
         out[mask] = ma
         return out
@@ -126,12 +124,9 @@ class VoxelStore:
         mk = self._a["keys"][:self._m]
         parts = []
         for keys, base in ((mk, None), (self._bk, self._bi)):
-            a, b = np.searchsorted(keys, lo, "left"), np.searchsorted(keys, hi, "right")
-            cnt = b - a
-            tot = int(cnt.sum())
-            if not tot:
+            idx = concat_ranges(np.searchsorted(keys, lo, "left"), np.searchsorted(keys, hi, "right"))
+            if not len(idx):
                 continue
-            idx = np.repeat(a - np.r_[0, np.cumsum(cnt)[:-1]], cnt) + np.arange(tot)
             parts.append(idx if base is None else base[idx])
         if not parts:
             return np.zeros(0, np.int64)

@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.sorted_keys import concat_ranges, merge_positions
+
 BITS = 21
 BIAS = 1 << (BITS - 1)
 MASK = (1 << BITS) - 1
@@ -45,15 +47,6 @@ def unpack_keys(keys: np.ndarray) -> np.ndarray:
     out[:, 1] = ((k >> BITS) & MASK) - BIAS
     out[:, 2] = (k & MASK) - BIAS
     return out
-
-
-def _ranges(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """The integers of the half-open ranges [lo[q], hi[q]) (hi >= lo), concatenated."""
-    n = hi - lo
-    tot = int(n.sum())
-    if not tot:
-        return np.zeros(0, np.int64)
-    return np.repeat(lo - np.r_[0, np.cumsum(n)[:-1]], n) + np.arange(tot)
 
 
 def logit(p: np.ndarray) -> np.ndarray:
@@ -184,14 +177,11 @@ class VoxelMap:
         return self._ms
 
     def _merge(self) -> None:
-        B = len(self._bk)
-        if not B:
+        if not len(self._bk):
             return
-        dest = np.searchsorted(self._mk, self._bk) + np.arange(B)
-        n = len(self._mk) + B
+        dest, main = merge_positions(self._mk, self._bk)
+        n = len(main)
         keys, slots = np.empty(n, np.int64), np.empty(n, np.int32)
-        main = np.ones(n, bool)
-        main[dest] = False
         keys[dest], slots[dest] = self._bk, self._bs
         keys[main], slots[main] = self._mk, self._ms
         self._mk, self._ms = keys, slots
@@ -344,7 +334,7 @@ class VoxelMap:
         lo_out, hi_out = at(ja - 2, -BIAS, "left"), at(jb + 2, BIAS - 1, "right")
         lo_in = np.clip(at(ja + 2, -BIAS, "left"), lo_out, hi_out)
         hi_in = np.clip(at(jb - 2, BIAS - 1, "right"), lo_in, hi_out)
-        rim = np.concatenate([_ranges(lo_out, lo_in), _ranges(hi_in, hi_out)])
+        rim = np.concatenate([concat_ranges(lo_out, lo_in), concat_ranges(hi_in, hi_out)])
         rim_kept = rim[~self._far(k[rim], cx, cy, r)]
         if int((hi_in - lo_in).sum()) + len(rim_kept) == len(k):
             return None

@@ -1,0 +1,24 @@
+"""Small numpy helpers for the sorted int64 key indexes of the voxel stores (the map keeper's
+``VoxelMap``, the grid publisher's ``VoxelStore``): each keeps a sorted main run plus a small sorted
+side run of recent inserts, and reads key ranges with ``searchsorted``."""
+from __future__ import annotations
+
+import numpy as np
+
+
+def concat_ranges(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """The integers of the half-open ranges [lo[q], hi[q]) (hi >= lo), concatenated in order."""
+    n = np.asarray(hi) - np.asarray(lo)
+    tot = int(n.sum())
+    if not tot:
+        return np.zeros(0, np.int64)
+    return np.repeat(lo - np.r_[0, np.cumsum(n)[:-1]], n) + np.arange(tot)
+
+
+def merge_positions(main: np.ndarray, side: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where the sorted keys ``main`` and ``side`` (disjoint) land in their sorted merge:
+    (positions of the ``side`` keys, mask of the positions that take the ``main`` keys, in order)."""
+    dest = np.searchsorted(main, side) + np.arange(len(side))
+    from_main = np.ones(len(main) + len(side), bool)
+    from_main[dest] = False
+    return dest, from_main
