@@ -13,7 +13,6 @@ one…) is decoded again by the general path, plain msgpack plus pydantic, which
 """
 from __future__ import annotations
 
-import types
 import typing
 from typing import Any, TypeVar
 
@@ -83,16 +82,14 @@ def _is_array(ann: Any) -> bool:
     return any(isinstance(m, ArraySpec) for m in getattr(ann, "__metadata__", ()))
 
 
-def _wire_type(ann: Any, metadata: list) -> Any:
-    """The msgspec type of one field: arrays (also optional ones and ``dict[str, array]``) as
-    :class:`_WireArray`; anything else stays raw msgpack for the general decoder."""
-    if any(isinstance(m, ArraySpec) for m in metadata) or _is_array(ann):
-        return _WireArray
+def _wire_type(model: type[Frame], name: str) -> Any:
+    """The msgspec type of one field: array fields (:meth:`Frame.array_specs`, optional ones too)
+    and ``dict[str, array]`` as :class:`_WireArray`; anything else stays raw msgpack for the general
+    decoder. A nil where an array is required is left to pydantic, which names it as before."""
+    if name in model.array_specs():
+        return _WireArray | None
+    ann = model.model_fields[name].annotation
     args = typing.get_args(ann)
-    if typing.get_origin(ann) in (typing.Union, types.UnionType) and len(args) == 2 and type(None) in args:
-        inner = args[0] if args[1] is type(None) else args[1]
-        if _is_array(inner):
-            return _WireArray | None
     if typing.get_origin(ann) is dict and len(args) == 2 and args[0] is str and _is_array(args[1]):
         return dict[str, _WireArray]
     return msgspec.Raw
@@ -107,8 +104,8 @@ def _wire_decoder(model: type[Frame]) -> tuple[msgspec.msgpack.Decoder, tuple[tu
     if got is None:
         fields = [("schema", str)]
         kinds = []
-        for name, info in model.model_fields.items():
-            t = _wire_type(info.annotation, info.metadata)
+        for name in model.model_fields:
+            t = _wire_type(model, name)
             fields.append((name, t, msgspec.UNSET))
             kinds.append((name, t is msgspec.Raw))
         struct = msgspec.defstruct(f"Wire{model.__name__}", fields, forbid_unknown_fields=True)
