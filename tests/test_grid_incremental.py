@@ -1,6 +1,6 @@
 """The incremental grid build (world-anchored per-cell state, only touched cells recomputed) gives
 exactly the layers of the full build (the window recomputed from every voxel), for random MapUpdate
-sequences with re-observations, new voxels, evictions, whole tiles appearing and vanishing, ground
+sequences with re-observations (with new cell fields or only new hits), new voxels, evictions, whole tiles appearing and vanishing, ground
 refits, hits crossing ``min_hits``, ``full`` updates and a moving robot."""
 from __future__ import annotations
 
@@ -50,6 +50,19 @@ def _assert_same(b: GridBuilder, robot) -> None:
         np.testing.assert_array_equal(inc[k], full[k], err_msg=f"layer {k}")
 
 
+def _reobserved(b: GridBuilder, sel: np.ndarray, seq: int, hits_add: int = 1, **changes) -> MapUpdate:
+    """The voxels ``sel`` (indices in key order) seen again: hits + ``hits_add``, a new last-seen time
+    and mean density, and the cell fields as stored unless ``changes`` gives new ones."""
+    st = b.store
+    f = {"density_max_kg_m2": st.density_max[sel], "p_plants": st.p_plants[sel], "class_id": st.class_id[sel]}
+    f.update({k: np.asarray(v, f[k].dtype) for k, v in changes.items()})
+    m = len(sel)
+    return MapUpdate(robot="r1", seq=seq, stamp_ns=seq, frame_id="world", voxel_size_m=st.voxel_size_m, ijk=st.ijk()[sel],
+                     hits=(st.hits[sel] + hits_add).astype(np.uint32), density_mean_kg_m2=np.full(m, 3.0, np.float32),
+                     last_seen_ns=np.full(m, 10**9 * seq, np.int64), evicted_ijk=np.zeros((0, 3), np.int32),
+                     class_names=CLASSES, **f)
+
+
 @pytest.mark.parametrize(("vs", "res", "min_hits", "tol"), [(0.1, 0.1, 1, None), (0.2, 0.1, 1, None),
                                                             (0.1, 0.1, 2, None), (0.1, 0.1, 1, 0.15)])
 def test_incremental_layers_equal_the_full_build_for_random_update_sequences(vs, res, min_hits, tol):
@@ -78,6 +91,8 @@ def test_incremental_layers_equal_the_full_build_for_random_update_sequences(vs,
         for part in np.array_split(np.concatenate([re, new]), 1 + step % 3):  # several updates per build
             b.apply(_update(rng, part, seq, vs, hits_max=hm))
             seq += 1
+        b.apply(_reobserved(b, np.flatnonzero(rng.random(len(b.store)) < 0.1), seq, hits_add=int(rng.integers(0, 2))))
+        seq += 1  # seen again, nothing new (hits may cross min_hits)
         b.apply(_update(rng, np.zeros((0, 3)), seq, vs, evicted=ev))
         seq += 1
         robot = robot + rng.uniform(-1.2, 1.2, 2)
@@ -102,6 +117,54 @@ def test_a_build_without_changes_recomputes_nothing_and_a_small_update_only_its_
     b.apply(_update(rng, obst, 1, 0.1))
     _assert_same(b, np.array([0.3, 0.2]))
     assert 0 < b.cells_recomputed <= 5
+
+
+@pytest.mark.parametrize("min_hits", [1, 2])
+def test_a_reobservation_that_changes_no_cell_field_recomputes_no_cell(min_hits):
+    """Most voxels of a map update were only seen again (hits, last-seen time, mean density): no
+    layer reads those, so no cell is recomputed, and the layers stay the full build's. A change of a
+    cell field, or hits crossing ``min_hits``, recomputes the cells of that voxel."""
+    rng = np.random.default_rng(8)
+    b = GridBuilder(GridSettings(size_m=8.0, min_hits=min_hits, ground_refit_s=0.0,
+                                 ground=GroundSettings(tile_m=2.0, min_columns=15)))
+    up = _update(rng, _field(rng, -5, 5, -5, 5, 0.1), 0, 0.1)
+    up.hits[:] = 5  # all members whatever min_hits is
+    b.apply(up)
+    robot = np.array([0.2, -0.1])
+    b.build(robot)
+    fits = b.ground.fits
+    everything = np.arange(len(b.store))
+    b.apply(_reobserved(b, everything, 1))
+    b.build(robot)
+    assert b.cells_recomputed == 0 and b.ground.fits == fits  # no cell, no ground tile touched
+    _assert_same(b, robot)
+    ijk = b.store.ijk()
+    x, y, z = ((ijk + 0.5) * 0.1).T
+    h = z - b.ground.height(x, y)
+    obst = np.flatnonzero((h > 0.4) & (h < 0.8) & (np.hypot(x - robot[0], y - robot[1]) < 3))[:1]  # gets denser
+    i, j = ijk[obst[0], :2]
+    b.apply(_reobserved(b, obst, 2, density_max_kg_m2=[1234.0]))
+    origin, layers = b.build(robot)
+    assert 0 < b.cells_recomputed <= 4
+    _assert_same(b, robot)
+    c, r = np.floor(((np.array([i, j]) + 0.5) * 0.1 - origin) / 0.1).astype(int)
+    assert layers["density_kg_m2"][r, c] >= 1234.0
+    if min_hits > 1:  # a dense voxel seen once (not a member: no cell changes), then again (a member)
+        gx, gy = robot + 1.05
+        k = int(np.floor((float(b.ground.height(np.array([gx]), np.array([gy]))[0]) + 0.6) / 0.1))
+        spot = np.array([[int(np.floor(gx / 0.1)), int(np.floor(gy / 0.1)), k]], np.int32)
+        one = _update(rng, spot, 3, 0.1)
+        one.hits[:], one.density_max_kg_m2[:] = 1, 2000.0
+        b.apply(one)
+        origin, layers = b.build(robot)
+        _assert_same(b, robot)
+        cell = tuple(np.floor(((spot[0, 1::-1] + 0.5) * 0.1 - origin[::-1]) / 0.1).astype(int))  # (row, col)
+        assert layers["density_kg_m2"][cell] < 2000.0
+        sel = np.flatnonzero((b.store.ijk() == spot[0]).all(axis=1))
+        b.apply(_reobserved(b, sel, 4))
+        origin, layers = b.build(robot)
+        assert b.cells_recomputed > 0 and layers["density_kg_m2"][cell] == 2000.0
+        _assert_same(b, robot)
 
 
 def test_the_voxel_store_matches_a_dictionary_of_voxels_over_random_updates_and_evictions():

@@ -45,6 +45,9 @@ from services.grid_publisher.ground import GroundModel, GroundSettings
 
 _OFF = 1 << 20
 _LIM = 1 << 20
+# the voxel fields a cell's layers are made of (with ijk and the min_hits membership): a re-observed
+# voxel whose fields here did not change (only its hits / last_seen / mean density did) changes no cell
+_CELL_FIELDS = ("density_max", "p_plants", "class_id")
 LAYERS = ("density_kg_m2", "known", "ground_z", "max_height", "p_plants", "class")
 
 
@@ -83,6 +86,7 @@ class VoxelStore:
         self.voxel_size_m: float | None = None
         self.class_names: list[str] = []
         self.last_membership_ijk = np.zeros((0, 3), np.int64)
+        self.last_presence_ijk = np.zeros((0, 3), np.int64)
         self.last_membership_sign = np.zeros(0, np.int8)
         self.clear()
 
@@ -167,10 +171,14 @@ class VoxelStore:
         return self.ijk_
 
     def apply(self, up: MapUpdate, min_hits: int = 1) -> np.ndarray | None:
-        """Apply one update; returns the (M, 3) ijk of changed/evicted voxels (None = everything
-        changed). ``last_membership_ijk`` is then the (M, 3) ijk of the voxels that entered (sign +1
-        in ``last_membership_sign``) or left (−1) the set of voxels with at least ``min_hits`` hits
-        (inserted, evicted, hits crossing it).
+        """Apply one update; returns the (M, 3) ijk of the voxels that can change a cell (None =
+        everything changed): new and evicted ones, and re-observed ones whose ``_CELL_FIELDS`` or
+        ``min_hits`` membership changed. A map update lists every voxel a cloud hit, and ~75 % of
+        them (park demo) changed only their hits count, last-seen time and mean density, which no
+        layer reads. ``last_presence_ijk`` is the (M, 3) ijk of the voxels inserted or evicted (what
+        the ground planes are fitted from); ``last_membership_ijk`` the (M, 3) ijk of the voxels
+        that entered (sign +1 in ``last_membership_sign``) or left (−1) the set of voxels with at
+        least ``min_hits`` hits (inserted, evicted, hits crossing it).
         Raises FrameError for indices beyond ±2^20 voxels."""
         for name in ("ijk", "evicted_ijk"):
             a = getattr(up, name)
@@ -228,11 +236,16 @@ class VoxelStore:
             inb = self._bk[bt] == new_keys
         found = am | inb
         slot = np.where(am, at, self._bi[bt] if len(self._bk) else 0)
+        differs = np.zeros(len(new_keys), bool)  # re-observed voxels whose grid-relevant state changed
         if found.any():  # re-observed voxels: overwritten in place
             s = slot[found]
             flip = (A["hits"][s] >= min_hits) != (vals["hits"][found] >= min_hits)
             member.append(vals["ijk_"][found][flip].astype(np.int64))
             sign.append(np.where(vals["hits"][found][flip] >= min_hits, 1, -1).astype(np.int8))
+            d = flip.copy()
+            for f in _CELL_FIELDS:
+                d |= A[f][s] != vals[f][found]
+            differs[found] = d
             for f, v in vals.items():
                 A[f][s] = v[found]
         fresh = ~found
@@ -269,9 +282,10 @@ class VoxelStore:
             self.compact()
         self.last_membership_ijk = np.concatenate(member)
         self.last_membership_sign = np.concatenate(sign)
+        self.last_presence_ijk = np.concatenate([vals["ijk_"][fresh].astype(np.int64), up.evicted_ijk.astype(np.int64)])
         if everything:
             return None
-        return np.concatenate([up.ijk, up.evicted_ijk]).astype(np.int64)
+        return np.concatenate([vals["ijk_"][fresh | differs].astype(np.int64), up.evicted_ijk.astype(np.int64)])
 
 
 @dataclass
@@ -388,7 +402,10 @@ class GridBuilder:
         if self._all_dirty or not len(changed):
             return
         vs = self.store.voxel_size_m
-        tx, ty = self.ground.tile_of((changed[:, 0] + 0.5) * vs, (changed[:, 1] + 0.5) * vs)
+        moved = self.store.last_presence_ijk  # the planes are fitted from the voxels present
+        if not len(moved):
+            return
+        tx, ty = self.ground.tile_of((moved[:, 0] + 0.5) * vs, (moved[:, 1] + 0.5) * vs)
         if len(tx) < 100_000:
             u = np.unique(tx * _TK + ty)  # a few tiles: the set is built from those, not per voxel
             ux = (u + _TK // 2) // _TK
