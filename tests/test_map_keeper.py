@@ -223,6 +223,37 @@ def test_eviction_by_age_horizon():
     assert len(evicted) == 1 and len(view) == 1
 
 
+def test_take_changes_gives_the_current_state_of_every_changed_voxel_through_evictions_and_slot_reuse():
+    """The changed voxels come from the slots the map update returned when nothing was removed
+    since, else from a search of the index: either way exactly the present voxels among those the
+    clouds since the last call touched, with their current values, whatever evictions happened
+    before, between or after the clouds (freed slots are handed to the next new voxels)."""
+    rng = np.random.default_rng(21)
+    k = keeper(radius_m=3.0, evict_every_s=0.0)
+    fields = ("ijk", "hits", "density_max_kg_m2", "density_mean_kg_m2", "p_plants", "class_id", "last_seen_ns")
+    seq, fast, seen = 0, 0, 0
+    for step in range(60):
+        touched = []
+        for _ in range(int(rng.integers(1, 3))):  # one or two clouds per update
+            centre = rng.uniform(-4, 4, 2)
+            if rng.random() < 0.5:  # an eviction before this cloud
+                k.evict(centre, seq * 100_000_000, force=True)
+            pts = np.column_stack([rng.uniform(-3, 3, (300, 2)) + centre, rng.uniform(0, 1, 300)])
+            k.ingest(cloud(pts, float(rng.uniform(0, 50)), plants_p=float(rng.uniform()), seq=seq))
+            touched.append(np.unique(pack_ijk(np.floor(pts / 0.1).astype(np.int64))))
+            seq += 1
+        if rng.random() < 0.4:  # an eviction after the clouds
+            k.evict(rng.uniform(-4, 4, 2), seq * 100_000_000, force=True)
+        fast += len(touched) == 1 and k._changed[0][2] == k.map.removals
+        view, _ = k.take_changes()
+        want = k.map.lookup(np.unique(np.concatenate(touched)))
+        assert len(view) == len(want)
+        seen += len(view)
+        for f in fields:
+            np.testing.assert_array_equal(getattr(view, f), getattr(want, f), err_msg=f"{f} at step {step}")
+    assert 5 < fast < 55 and seen > 5000  # both ways were taken
+
+
 def test_box_query_returns_exactly_the_voxels_inside():
     m = VoxelMap(0.1, C)
     rng = np.random.default_rng(1)

@@ -83,11 +83,10 @@ def _insert_rate(drive: Drive, scans: int, keeper: MapKeeper) -> tuple[float, fl
         d = aggregate(pts, dens, p, cp, fov, k * 100_000_000, keeper.map.voxel_size_m)
         if keeper.store:
             keeper.store.append_delta(d)
-        keeper.map.apply(d)
+        keeper.note_changed(d, keeper.map.apply(d))
         keeper.evict(drive.pose_xy(k), k * 100_000_000)
         t_total += time.perf_counter() - t0
         pts_total += len(pts)
-        keeper._changed.append(d.keys)
         keeper.take_changes()  # what the node does before publishing map/update (not timed here)
     return pts_total / t_total, t_total / scans * 1e3
 

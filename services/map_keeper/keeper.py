@@ -74,7 +74,7 @@ class MapKeeper:
         self.counters = KeeperCounters()
         self.map = VoxelMap(settings.voxel_size_m, len(self.class_names), settings.logodds_clamp)
         self.store = MapStore(data_dir, settings.fsync, settings.fsync_interval_s, self.log) if data_dir else None
-        self._changed: list[np.ndarray] = []
+        self._changed: list[tuple[np.ndarray, np.ndarray, int]] = []  # (keys, slots, map.removals) per cloud
         self._evicted: list[np.ndarray] = []
         self._last_evict_ns: int | None = None
         self.latest_stamp_ns = 0
@@ -156,15 +156,20 @@ class MapKeeper:
         durable = True
         if self.store:
             durable = self.store.append_delta(delta)
-        self.map.apply(delta)
+        slots = self.map.apply(delta)
         self.counters.accepted += 1
         self.counters.points += delta.points
         self.unacked += 1
         if durable:
             self._ack()
-        self._changed.append(delta.keys)
+        self.note_changed(delta, slots)
         self.latest_stamp_ns = max(self.latest_stamp_ns, cloud.stamp_ns)
         return delta
+
+    def note_changed(self, delta: VoxelDelta, slots: np.ndarray) -> None:
+        """Remember the voxels of ``delta`` (held in ``slots``, as :meth:`VoxelMap.apply` returned)
+        for the next :meth:`take_changes`."""
+        self._changed.append((delta.keys, slots, self.map.removals))
 
     def _ack(self) -> None:
         self.counters.acknowledged += self.unacked
@@ -210,12 +215,16 @@ class MapKeeper:
     def take_changes(self) -> tuple[VoxelView, np.ndarray]:
         """Voxels changed since the last call (current state) and keys evicted since then (minus
         those seen again)."""
-        # one cloud per update (the default): its delta keys are already sorted and unique
-        changed = (self._changed[0] if len(self._changed) == 1 else np.unique(np.concatenate(self._changed))
-                   if self._changed else np.zeros(0, np.int64))
+        batches, self._changed = self._changed, []
         evicted = np.unique(np.concatenate(self._evicted)) if self._evicted else np.zeros(0, np.int64)
-        self._changed, self._evicted = [], []
-        view = self.map.lookup(changed, assume_unique=True)
+        self._evicted = []
+        if len(batches) == 1 and batches[0][2] == self.map.removals:
+            # one cloud per update (the default) and nothing removed since: its delta keys are sorted
+            # and unique and its slots still theirs, so no second search of the index (~10 % of CPU)
+            view = self.map.view_of(batches[0][0], batches[0][1])
+        else:
+            changed = np.unique(np.concatenate([b[0] for b in batches])) if batches else np.zeros(0, np.int64)
+            view = self.map.lookup(changed, assume_unique=True)
         if len(evicted):
             live = np.searchsorted(self.map.keys, evicted)
             inside = live < len(self.map.keys)

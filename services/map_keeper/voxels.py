@@ -159,6 +159,7 @@ class VoxelMap:
         self._cols["class_score"] = np.zeros((capacity, self.n_classes), np.float32)
         self._free = np.zeros(0, np.int32)
         self._used = 0  # slots [0, _used) have been handed out at least once
+        self.removals = 0  # calls of remove() that freed slots: slots from before stay valid while it is unchanged
 
     #: the side index is merged once it holds more than max(BUFFER_MIN, main / 8) keys
     BUFFER_MIN = 1 << 16
@@ -243,10 +244,11 @@ class VoxelMap:
         return got
 
     # updates ----------------------------------------------------------------------------------
-    def apply(self, delta: VoxelDelta) -> None:
-        """Fold one cloud's :class:`VoxelDelta` in (insert new voxels, update the others)."""
+    def apply(self, delta: VoxelDelta) -> np.ndarray:
+        """Fold one cloud's :class:`VoxelDelta` in (insert new voxels, update the others); returns
+        the slot of each of ``delta.keys`` (valid for :meth:`view_of` until :attr:`removals` changes)."""
         if len(delta) == 0:
-            return
+            return np.zeros(0, np.int32)
         u = delta.keys
         found, slot = self._find(u)
         new = ~found
@@ -267,6 +269,7 @@ class VoxelMap:
         c["logodds"][slot] = logodds_update(c["logodds"][slot], delta.logit_obs, self.clamp)
         c["class_score"][slot] += delta.class_sum[:, : self.n_classes]
         c["last_seen"][slot] = delta.stamp_ns
+        return slot
 
     def remove(self, keys: np.ndarray) -> np.ndarray:
         """Remove ``keys`` (those present); returns the keys removed."""
@@ -280,6 +283,8 @@ class VoxelMap:
         hit[inside] = self.keys[pos[inside]] == keys[inside]
         idx = np.unique(pos[hit])
         removed = self.keys[idx]
+        if len(idx):
+            self.removals += 1
         self._free = np.concatenate([self._free, self.slots[idx]])
         keep = np.ones(len(self.keys), bool)
         keep[idx] = False
@@ -303,6 +308,7 @@ class VoxelMap:
         if not bad.any():
             return np.zeros(0, np.int64)
         removed = self.keys[bad]
+        self.removals += 1
         self._free = np.concatenate([self._free, self.slots[bad]])
         self._mk, self._ms = self._mk[~bad], self._ms[~bad]
         return removed
@@ -372,6 +378,11 @@ class VoxelMap:
 
     def everything(self) -> VoxelView:
         return self._view(self.keys, self.slots)
+
+    def view_of(self, keys: np.ndarray, slots: np.ndarray) -> VoxelView:
+        """The voxels of sorted ``keys`` whose ``slots`` :meth:`apply` returned, no search (the
+        caller checks that :attr:`removals` has not changed since)."""
+        return self._view(np.asarray(keys, np.int64), np.asarray(slots, np.int32))
 
     def _view(self, keys: np.ndarray, s: np.ndarray) -> VoxelView:
         """The voxels of ``keys`` (sorted) held in slots ``s``."""
