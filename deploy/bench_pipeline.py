@@ -15,7 +15,8 @@ scan→scores p50/p95/p99 overall and per 5 s window, per-stage latency (``e2e_m
 service's status: the benchmark itself subscribes only to the small ``odom_pose`` and
 ``paths_scores`` unless ``--observe-all``, so it does not add a copy of every grid and cloud to the
 load it measures), CPU % and RSS MB per process over time (one sample per ``--sample`` s), and, for
-soaks, latency p95 and RSS per minute (flat = no leak, no backlog).
+soaks, per minute: latency p50/p95 of the scores that arrived in it, RSS, CPU % per process (flat = no
+leak, no backlog; the camera's fixed work per frame makes its CPU % a yardstick of the host's speed).
 JSON keys: ``rate_hz``, ``scans_in``, ``scores_out``, ``dropped``, ``latency_ms: {p50, p95, p99}``,
 ``rss_mb_max`` and the details.
 """
@@ -143,19 +144,27 @@ class LoopFeeder:
         return st
 
 
-def per_minute(latencies_ms: list[float], resources: dict, seconds: float) -> list[dict]:
-    """RSS (sum over processes) per minute: for soaks. Latencies are per sample, not timed: split evenly."""
+def per_minute(at_s: list[float], latencies_ms: list[float], resources: dict, seconds: float) -> list[dict]:
+    """Per minute of the run, for soaks: scores out, latency p50/p95 of the scores that arrived in
+    that minute (``at_s``: arrival, s since the start), RSS summed over the processes (each one's
+    max in the minute), and each process's mean CPU %. The camera's work per frame is fixed (the
+    same recorded frames every pass), so its CPU % following the others tells a slower host from a
+    pipeline whose work grows."""
     out = []
     minutes = max(1, int(np.ceil(seconds / 60.0)))
-    lat = np.asarray(latencies_ms)
+    at, lat = np.asarray(at_s, float), np.asarray(latencies_ms, float)
     for m in range(minutes):
-        chunk = lat[int(len(lat) * m / minutes):int(len(lat) * (m + 1) / minutes)]
-        rss = 0.0
-        for samples in resources.values():
-            vals = [r for (t, _, r) in samples if m * 60 <= t < (m + 1) * 60]
-            rss += max(vals) if vals else 0.0
-        out.append({"minute": m, "latency_ms_p95": round(float(np.percentile(chunk, 95)), 2) if chunk.size else None,
-                    "rss_mb_total": round(rss, 1)})
+        chunk = lat[(at >= m * 60) & (at < (m + 1) * 60)] if m < minutes - 1 else lat[at >= m * 60]
+        rss, cpu = 0.0, {}
+        for name, samples in resources.items():
+            inside = [(c, r) for (t, c, r) in samples if m * 60 <= t < (m + 1) * 60]
+            rss += max(r for _, r in inside) if inside else 0.0
+            if inside:
+                cpu[name] = round(float(np.mean([c for c, _ in inside])), 1)
+        out.append({"minute": m, "n": int(chunk.size),
+                    "latency_ms_p50": round(float(np.median(chunk)), 2) if chunk.size else None,
+                    "latency_ms_p95": round(float(np.percentile(chunk, 95)), 2) if chunk.size else None,
+                    "rss_mb_total": round(rss, 1), "cpu_pct": cpu, "cpu_pct_total": round(sum(cpu.values()), 1)})
     return out
 
 
@@ -232,7 +241,7 @@ def main(args: argparse.Namespace) -> int:
     }
     result["latency_ms_windows"] = windows(r.latency_by_stamp_at_s.get(last, []), lat)
     if args.soak:
-        result["per_minute"] = per_minute(lat, r.resources, seconds)
+        result["per_minute"] = per_minute(r.latency_by_stamp_at_s.get(last, []), lat, r.resources, seconds)
     print(f"rate={args.rate:g} Hz scans_in={scans_in} scores_out={result['scores_out']} ({last}={result['last_stage_out']}) "
           f"dropped={result['dropped']} skipped={result['skipped']} latency {result['latency_ms']['stage']} "
           f"p50={result['latency_ms']['p50']} p95={result['latency_ms']['p95']} p99={result['latency_ms']['p99']} ms "

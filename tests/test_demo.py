@@ -152,5 +152,9 @@ def test_pipeline_bench_retimes_frames_and_summarises_per_minute():
     f = decode(retimed(encode(scan(3)), 100, 10_000_000_000))
     assert f.seq == 103 and f.stamp_ns == 3 * 100_000_000 + 10_000_000_000
     np.testing.assert_array_equal(f.points, scan(3).points)
-    rows = per_minute(list(range(120)), {"a": [(10.0, 5.0, 100.0), (70.0, 5.0, 120.0)]}, 120.0)
-    assert [r["rss_mb_total"] for r in rows] == [100.0, 120.0] and rows[1]["latency_ms_p95"] > rows[0]["latency_ms_p95"]
+    at = [0.5 * i for i in range(240)]  # a score every 0.5 s for 2 min; the second minute's are slower
+    lat = [100.0 if t < 60 else 300.0 for t in at]
+    rows = per_minute(at, lat, {"a": [(10.0, 5.0, 100.0), (70.0, 7.0, 120.0)], "b": [(20.0, 10.0, 50.0)]}, 120.0)
+    assert [r["rss_mb_total"] for r in rows] == [150.0, 120.0] and [r["n"] for r in rows] == [120, 120]
+    assert [r["latency_ms_p95"] for r in rows] == [100.0, 300.0]
+    assert rows[0]["cpu_pct"] == {"a": 5.0, "b": 10.0} and rows[1]["cpu_pct"] == {"a": 7.0} and rows[0]["cpu_pct_total"] == 15.0
