@@ -116,3 +116,42 @@ def test_ground_refit_with_no_points_is_a_no_op_not_an_error():
     model.refit(np.zeros((0, 3)))
     model.refit(np.zeros((0, 3)), tiles=set())
     assert model.fits == 0
+
+
+def test_refits_of_some_tiles_leave_the_planes_a_full_resolve_gives_and_report_what_changed():
+    """A refit resolves only the tiles near the refitted ones (borrowing reaches ``borrow_rings``
+    tiles): after random refits of random tile sets (tiles with enough columns, sparse tiles that
+    borrow, tiles that empty), ``planes`` equals a resolve of every tile, ``take_changed`` lists
+    exactly the tiles whose plane differs from before, and ``height`` follows the new planes."""
+    import copy
+
+    from services.grid_publisher.ground import GroundModel, GroundSettings
+
+    rng = np.random.default_rng(4)
+    model = GroundModel(GroundSettings(tile_m=2.0, min_columns=30, borrow_rings=2, refit_change=0.0))
+    for step in range(40):
+        n = int(rng.integers(0, 4000))
+        xy = rng.uniform(-12, 12, (n, 2))
+        keep = rng.random(n) < np.where(np.hypot(*xy.T) < 6 + 6 * rng.random(), 1.0, 0.05)  # sparse rims borrow
+        xy = xy[keep]
+        z = 0.1 * xy[:, 0] * rng.uniform(-1, 1) - 0.05 * xy[:, 1] + rng.normal(scale=0.02, size=len(xy))
+        pts = np.column_stack([xy, z])
+        present = set(zip(*[a.tolist() for a in model.tile_of(pts[:, 0], pts[:, 1])], strict=True))
+        known = sorted(present | set(model.level))
+        tiles = None if step % 9 == 0 else {known[i] for i in rng.choice(len(known), min(len(known), 6), replace=False)} if known else set()
+        before = {t: p.copy() for t, p in model.planes.items()}
+        model.refit(pts, tiles)
+        ref = copy.deepcopy(model)
+        ref._resolve(None)
+        assert set(model.planes) == set(ref.planes), step
+        for t in ref.planes:
+            np.testing.assert_array_equal(model.planes[t], ref.planes[t], err_msg=f"tile {t} step {step}")
+        diff = {t for t in set(before) | set(model.planes)
+                if t not in before or t not in model.planes or not np.array_equal(before[t], model.planes[t])}
+        assert model.take_changed() == diff, step
+        if model.planes:
+            t = next(iter(model.planes))
+            x, y = (np.array(t, float) + 0.5) * 2.0
+            a, b, c, d = model.planes[t]
+            assert model.height(np.array([x]), np.array([y]))[0] == pytest.approx(-(a * x + b * y + d) / c)
+    assert model.fits > 50

@@ -649,17 +649,10 @@ class GridBuilder:
             self._rebuild = True
             origin, n, _ = self._window(robot_xy)
             return origin, empty_layers(n, n, self.s.unknown_kg_m2)
-        before = dict(self.ground.planes)
-        version = self.ground.version
         self._refit_ground(robot_xy)
+        changed_tiles = {t[0] * _TK + t[1] for t in self.ground.take_changed()}
         if not self.s.incremental:
             return self.full_layers(robot_xy)
-        changed_tiles: set[int] = set()
-        if self.ground.version != version:
-            for t in set(before) | set(self.ground.planes):
-                a, b = before.get(t), self.ground.planes.get(t)
-                if a is None or b is None or not np.array_equal(a, b):
-                    changed_tiles.add(t[0] * _TK + t[1])
         origin, n, K = self._window(robot_xy)
         self._update_state(changed_tiles, K, n)
         return origin, self.world.crop(int(K[1]), int(K[0]), n)

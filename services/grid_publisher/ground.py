@@ -71,7 +71,9 @@ class GroundModel:
         self.planes: dict[tuple[int, int], np.ndarray] = {}    # tile -> plane used (own or borrowed)
         self.columns: dict[tuple[int, int], int] = {}          # tile -> column count at the last fit
         self.fits = 0
-        self.version = 0  # bumped whenever a plane changes
+        self.version = 0  # bumped by every refit
+        self.changed: set[tuple[int, int]] = set()  # tiles whose plane (in ``planes``) changed, came or went since take_changed()
+        self._lut: tuple | None = None  # (version, x0, y0, lut, P) of height()
 
     def tile_of(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return np.floor(np.asarray(x) / self.s.tile_m).astype(np.int64), np.floor(np.asarray(y) / self.s.tile_m).astype(np.int64)
@@ -86,6 +88,7 @@ class GroundModel:
         starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]]) if len(ks) else np.zeros(0, np.int64)
         ends = np.r_[starts[1:], len(ks)] if len(ks) else np.zeros(0, np.int64)  # no points: no tiles
         present = set()
+        touched: set[tuple[int, int]] = set()  # tiles whose own plane or level may have changed
         for a, b in zip(starts, ends, strict=True):  # one Open3D call per tile, not per point
             idx = order[a:b]
             t = (int(tx[idx[0]]), int(ty[idx[0]]))
@@ -96,6 +99,7 @@ class GroundModel:
             if last is not None and abs(len(idx) - last) < max(20, self.s.refit_change * last):
                 continue  # the ground of this tile has barely changed: keep its plane
             pts = lowest_xyz[idx]
+            touched.add(t)
             self.columns[t] = len(idx)
             plane = fit_plane(pts, self.s)
             self.fits += 1
@@ -109,24 +113,52 @@ class GroundModel:
                 self.level.pop(t, None)
                 self.fitted.pop(t, None)
                 self.columns.pop(t, None)
-        self._resolve()
+                touched.add(t)
+        self._resolve(None if tiles is None else touched)
         self.version += 1
 
-    def _resolve(self) -> None:
-        self.planes = {}
-        for t in self.level:
-            if t in self.fitted:
-                self.planes[t] = self.fitted[t]
+    def _resolve(self, touched: set[tuple[int, int]] | None = None) -> None:
+        """``planes`` from ``fitted`` and ``level``: of every tile (``touched`` None), else of the
+        tiles within ``borrow_rings`` of a touched one (the only ones whose borrowed plane can move:
+        a full pass over ~500 tiles per refit was ~4 % of the grid publisher's CPU). ``changed``
+        gets the tiles whose plane changed (added to those not yet taken)."""
+        old = self.planes
+        if touched is None:
+            todo = set(self.level) | set(old)
+            self.planes = {}
+        else:
+            R = self.s.borrow_rings
+            todo = {(x + dx, y + dy) for x, y in touched for dx in range(-R, R + 1) for dy in range(-R, R + 1)}
+            todo = {t for t in todo if t in self.level or t in old}
+            self.planes = dict(old)
+        for t in todo:
+            if t not in self.level:
+                self.planes.pop(t, None)
+                if t in old:
+                    self.changed.add(t)
                 continue
-            best = None
-            for ring in range(1, self.s.borrow_rings + 1):
-                cands = [(dx * dx + dy * dy, (t[0] + dx, t[1] + dy)) for dx in range(-ring, ring + 1)
-                         for dy in range(-ring, ring + 1) if max(abs(dx), abs(dy)) == ring
-                         and (t[0] + dx, t[1] + dy) in self.fitted]
-                if cands:
-                    best = self.fitted[min(cands)[1]]
-                    break
-            self.planes[t] = best if best is not None else np.array([0.0, 0.0, 1.0, -self.level[t]])
+            p = self._plane_of(t)
+            self.planes[t] = p
+            q = old.get(t)
+            if q is None or not np.array_equal(p, q):
+                self.changed.add(t)
+
+    def take_changed(self) -> set[tuple[int, int]]:
+        """The tiles whose plane changed since the last call (and forget them)."""
+        got, self.changed = self.changed, set()
+        return got
+
+    def _plane_of(self, t: tuple[int, int]) -> np.ndarray:
+        """The plane a tile uses: its own, else the nearest fitted one within ``borrow_rings``, else level."""
+        if t in self.fitted:
+            return self.fitted[t]
+        for ring in range(1, self.s.borrow_rings + 1):
+            cands = [(dx * dx + dy * dy, (t[0] + dx, t[1] + dy)) for dx in range(-ring, ring + 1)
+                     for dy in range(-ring, ring + 1) if max(abs(dx), abs(dy)) == ring
+                     and (t[0] + dx, t[1] + dy) in self.fitted]
+            if cands:
+                return self.fitted[min(cands)[1]]
+        return np.array([0.0, 0.0, 1.0, -self.level[t]])
 
     def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Ground z (m) at world (x, y) from the plane of the tile containing it; NaN without one."""
@@ -136,13 +168,16 @@ class GroundModel:
         if not self.planes:
             return out
         tx, ty = self.tile_of(x, y)
-        keys = np.array(list(self.planes), np.int64).reshape(-1, 2)
-        P = np.array(list(self.planes.values()))
-        # dense lookup over the bounding box of known tiles
-        x0, y0 = keys[:, 0].min(), keys[:, 1].min()
-        w, h = keys[:, 0].max() - x0 + 1, keys[:, 1].max() - y0 + 1
-        lut = np.full((w, h), -1, np.int64)
-        lut[keys[:, 0] - x0, keys[:, 1] - y0] = np.arange(len(keys))
+        if self._lut is None or self._lut[0] != (self.version, len(self.planes)):
+            keys = np.array(list(self.planes), np.int64).reshape(-1, 2)
+            P = np.array(list(self.planes.values()))
+            # dense lookup over the bounding box of known tiles, kept until the planes change
+            x0, y0 = keys[:, 0].min(), keys[:, 1].min()
+            lut = np.full((keys[:, 0].max() - x0 + 1, keys[:, 1].max() - y0 + 1), -1, np.int64)
+            lut[keys[:, 0] - x0, keys[:, 1] - y0] = np.arange(len(keys))
+            self._lut = ((self.version, len(self.planes)), x0, y0, lut, P)
+        _, x0, y0, lut, P = self._lut
+        w, h = lut.shape
         ix, iy = tx - x0, ty - y0
         ok = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
         sel = np.full(x.shape, -1, np.int64)
