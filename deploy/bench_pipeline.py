@@ -213,8 +213,9 @@ def main(args: argparse.Namespace) -> int:
     last = next((t for t in ("paths_scores", "grid", "map_update", "fusion_cloud", "odom_scan")
                  if r.latency_by_stamp_ms.get(t)), None)
     scans_in = sum(n for k, n in r.play.sent.items() if k.endswith("/lidar/scan"))
-    per_stage = {n: {k: s.get(k, 0) for k in ("received", "processed", "dropped", "skipped", "rejected", "errors",
-                                              "published", "latency_ms_p95", "e2e_ms_p95")}
+    per_stage = {n: {**{k: s.get(k, 0) for k in ("received", "processed", "dropped", "skipped", "rejected", "errors",
+                                                 "published", "latency_ms_p95", "e2e_ms_p95")},
+                     "extra": s.get("extra", {})}  # the service's own counters (builds, voxels, resets ...)
                  for n, s in r.status.items()}
     procs = {}
     for name, samples in r.resources.items():
@@ -247,7 +248,7 @@ def main(args: argparse.Namespace) -> int:
           f"p50={result['latency_ms']['p50']} p95={result['latency_ms']['p95']} p99={result['latency_ms']['p99']} ms "
           f"rss_mb_max={result['rss_mb_max']}", flush=True)
     for n, s in per_stage.items():
-        print(f"  {n:<20} " + " ".join(f"{k}={v}" for k, v in s.items()), flush=True)
+        print(f"  {n:<20} " + " ".join(f"{k}={v}" for k, v in s.items() if k != "extra"), flush=True)
     if r.missing:
         print("  missing: " + ", ".join(r.missing), flush=True)
     write_json(args.json, result)
