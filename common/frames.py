@@ -266,7 +266,8 @@ class Grid(Frame):
 
     Cell (r, c) covers world x in ``origin_xy[0] + c*resolution_m`` … +resolution_m and y in
     ``origin_xy[1] + r*resolution_m`` … (row = y, col = x). Layers such as ``density_kg_m2``,
-    ``known``, ``ground_z``, ``max_height``, ``p_plants``, ``class``.
+    ``known``, ``ground_z``, ``max_height``, ``p_plants``, ``class``. ``stamp_ns`` is the time of
+    the newest map data in it; ``robot_xy_yaw`` the (possibly newer) pose it is centred on.
     """
 
     schema_id: ClassVar[str] = "tta.Grid/1"

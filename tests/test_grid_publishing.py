@@ -89,3 +89,30 @@ def test_the_rate_limit_holds_a_grid_back_for_the_timer_and_a_pose_only_change_w
     svc.on_tick()
     assert len(pub.sent) == 5
     assert decode(pub.sent[-1][0], Grid).robot_xy_yaw[0] == 0.5
+
+
+def test_a_grid_is_stamped_with_its_newest_map_data_not_the_newer_pose_it_is_centred_on():
+    """The pose of the next scan often arrives before that scan's map update: a grid built then from
+    the previous map must carry that map's stamp and latency origin, or the scan -> scores latency
+    would count a grid that does not hold the scan yet."""
+    def unpack_origin(att: bytes) -> int:  # common.service.pack_origin: one little-endian int64
+        return int.from_bytes(att, "little")
+
+    svc, r, pub = _runner(max_hz=1e6)
+    ground, _, _ = sloped_ground(-4, 4, -4, 4)
+    r.inbox.push("odom_pose", encode(_pose(0.0, 0)), 10)
+    _drain(r)
+    r.inbox.push("map_update", encode(update(ground, 0.0, seq=0)), 100)  # stamp_ns 0, origin 100
+    _drain(r)
+    r.inbox.push("odom_pose", encode(_pose(0.5, 7)), 700)  # stamp_ns 8, newer than the map
+    _drain(r)
+    svc.last_map_s = -1e18  # no map update is on its way: the pose-only change is built by the timer
+    svc.on_tick()
+    assert len(pub.sent) == 2
+    for payload, att in pub.sent:
+        assert decode(payload, Grid).stamp_ns == 0 and unpack_origin(att) == 100
+    assert decode(pub.sent[1][0], Grid).robot_xy_yaw[0] == 0.5  # centred on the new pose all the same
+    r.inbox.push("map_update", encode(update(ground[:10], 2400.0, seq=9)), 900)
+    _drain(r)
+    g = decode(pub.sent[-1][0], Grid)
+    assert g.stamp_ns == 9 and unpack_origin(pub.sent[-1][1]) == 900

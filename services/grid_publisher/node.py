@@ -9,7 +9,8 @@ so every map update queued meanwhile is coalesced into that one build; at most `
 second on average (default 10; a burst of two is allowed, for jitter). A map update the rate limit
 held back, and a pose-only change (the robot moved, no map update for 1/max_hz), are published by
 the timer (``tick_hz``, default 5·max_hz); an unchanged grid is republished once per
-``idle_republish_s``. A grid carries the origin (latency attachment) of the newest input it reflects.
+``idle_republish_s``. A grid's ``stamp_ns`` and latency origin are those of the newest map update
+in it (its content), not of the newer pose it may be centred on (``robot_xy_yaw``).
 
 Queryable ``tta/<robot>/grid?x0=…;y0=…;x1=…;y1=…;layers=a,b;compress=zstd`` answers any window in
 world metres (default: the whole latest grid) and any layers (default: all) as a ``tta.Grid/1``
@@ -104,7 +105,9 @@ class GridPublisher(Service):
         self.outputs = {"grid": Output("grid")}
         self.queryables = {"grid": "grid"}
         self.pose_xy_yaw: np.ndarray | None = None
-        self.stamp_ns = 0
+        self.stamp_ns = 0             # newest map update folded in: the grid's stamp (its content's time)
+        self.pose_stamp_ns = 0        # newest pose (the stamp while no map update came yet)
+        self._map_origin_ns = 0       # latency origin of the newest map update
         self.changed = False          # map or pose changed since the last build
         self.map_pending = False      # a map update applied but not yet in a published grid
         self.last_map_s = -1e18       # monotonic time of the last map update applied
@@ -169,6 +172,7 @@ class GridPublisher(Service):
             self.map_pending = True
             self.last_map_s = time.monotonic()
             self.stamp_ns = max(self.stamp_ns, frame.stamp_ns)
+            self._map_origin_ns = max(self._map_origin_ns, self._origin_ns)
             if frame.T_world_lidar is not None and self.pose_xy_yaw is None:
                 T = frame.T_world_lidar
                 self._fallback_pose = np.array([T[0, 3], T[1, 3], yaw_of(T)])
@@ -183,7 +187,7 @@ class GridPublisher(Service):
             if self.pose_xy_yaw is None or not np.allclose(new, self.pose_xy_yaw, atol=1e-6):
                 self.changed = True
             self.pose_xy_yaw = new
-            self.stamp_ns = max(self.stamp_ns, frame.stamp_ns)
+            self.pose_stamp_ns = max(self.pose_stamp_ns, frame.stamp_ns)
             if (self.latest is None and self.map_pending and self._map_updates_waiting() == 0
                     and self._may_publish(time.monotonic())):
                 self._build_and_publish()  # the first pose for a map that had nothing to centre on
@@ -202,7 +206,11 @@ class GridPublisher(Service):
         origin, layers = self.builder.build(pose[:2])
         self.build_ms_last = (time.perf_counter() - t0) * 1e3
         self.builds += 1
-        self.latest = Grid(robot=self.cfg.robot, seq=self.seq, stamp_ns=self.stamp_ns, frame_id="world",
+        # stamped with its content's time: the newest map update in it, not a newer pose it is merely
+        # centred on (a grid built from map k around pose k+1 stamped k+1 made the pipeline's scan ->
+        # scores latency look shorter than it is); the same for the latency origin it carries
+        stamp = self.stamp_ns if self._map_seen else self.pose_stamp_ns
+        self.latest = Grid(robot=self.cfg.robot, seq=self.seq, stamp_ns=stamp, frame_id="world",
                            origin_xy=origin, resolution_m=self.builder.s.resolution_m, layers=layers,
                            robot_xy_yaw=np.asarray(pose, np.float64))
         self.seq += 1
@@ -211,7 +219,7 @@ class GridPublisher(Service):
         self.coalesced += self._folded
         self._folded = 0
         now = time.monotonic()
-        self.publish("grid", self.latest_bytes)
+        self.publish("grid", self.latest_bytes, origin_ns=self._map_origin_ns if self._map_seen else None)
         self.last_pub = now
         self._tat = max(self._tat, now) + 1.0 / self.max_hz
         return True
@@ -229,7 +237,7 @@ class GridPublisher(Service):
                 self._build_and_publish()
             return
         if now - self.last_pub >= self.idle_republish_s:
-            self.publish("grid", self.latest_bytes)
+            self.publish("grid", self.latest_bytes, origin_ns=self._map_origin_ns if self._map_seen else None)
             self.last_pub = now
 
     def on_query(self, name: str, params: dict[str, str], payload: bytes | None) -> bytes | Grid:
