@@ -22,3 +22,13 @@ def merge_positions(main: np.ndarray, side: np.ndarray) -> tuple[np.ndarray, np.
     from_main = np.ones(len(main) + len(side), bool)
     from_main[dest] = False
     return dest, from_main
+
+
+def find_sorted(keys: np.ndarray, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(hit, pos) of ``queries`` in the sorted ``keys``: ``keys[pos[q]] == queries[q]`` where
+    ``hit[q]``; ``pos`` is clipped into range (0 for an empty ``keys``, where nothing hits)."""
+    queries = np.asarray(queries)
+    if not len(keys):
+        return np.zeros(len(queries), bool), np.zeros(len(queries), np.int64)
+    pos = np.minimum(np.searchsorted(keys, queries), len(keys) - 1)
+    return keys[pos] == queries, pos

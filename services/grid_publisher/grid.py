@@ -40,7 +40,7 @@ import numpy as np
 
 from common.codec import FrameError
 from common.frames import MapUpdate
-from common.sorted_keys import concat_ranges, merge_positions
+from common.sorted_keys import concat_ranges, find_sorted, merge_positions
 from services.grid_publisher.ground import GroundModel, GroundSettings
 
 _OFF = 1 << 20
@@ -206,13 +206,11 @@ class VoxelStore:
         ev = pack_ijk(up.evicted_ijk) if len(up.evicted_ijk) else np.zeros(0, np.int64)
         member, sign = [np.zeros((0, 3), np.int64)], [np.zeros(0, np.int8)]
         if len(ev) and self._live:  # evictions: dead slots (main run) / out of the buffer
-            pm = np.minimum(np.searchsorted(mk, ev), max(self._m - 1, 0))
-            hm = pm[(pm < self._m) & (mk[pm] == ev)] if self._m else np.zeros(0, np.int64)
-            hm = np.unique(hm[alive[hm]])
-            hb = np.zeros(0, np.int64)
-            if len(self._bk):
-                pb = np.minimum(np.searchsorted(self._bk, ev), len(self._bk) - 1)
-                hb = np.unique(pb[self._bk[pb] == ev])
+            in_m, pm = find_sorted(mk, ev)
+            hm = np.unique(pm[in_m])
+            hm = hm[alive[hm]]
+            in_b, pb = find_sorted(self._bk, ev)
+            hb = np.unique(pb[in_b])
             hit = np.concatenate([hm, self._bi[hb]])
             if len(hit):
                 if len(hm) and len(hb):
@@ -225,15 +223,10 @@ class VoxelStore:
                     self._bk, self._bi = np.delete(self._bk, hb), np.delete(self._bi, hb)
         vals = {"ijk_": up.ijk[sel].astype(np.int32), "density_max": up.density_max_kg_m2[sel], "p_plants": up.p_plants[sel],
                 "class_id": up.class_id[sel], "hits": up.hits[sel]}
-        at = np.minimum(np.searchsorted(mk, new_keys), max(self._m - 1, 0))
-        inm = (at < self._m) & (mk[at] == new_keys) if self._m else np.zeros(len(new_keys), bool)
+        inm, at = find_sorted(mk, new_keys)
         am = inm.copy()
         am[inm] = alive[at[inm]]
-        inb = np.zeros(len(new_keys), bool)
-        bt = np.zeros(len(new_keys), np.int64)
-        if len(self._bk):
-            bt = np.minimum(np.searchsorted(self._bk, new_keys), len(self._bk) - 1)
-            inb = self._bk[bt] == new_keys
+        inb, bt = find_sorted(self._bk, new_keys)
         found = am | inb
         slot = np.where(am, at, self._bi[bt] if len(self._bk) else 0)
         differs = np.zeros(len(new_keys), bool)  # re-observed voxels whose grid-relevant state changed

@@ -16,6 +16,7 @@ import numpy as np
 from common.config import PLANTS, ClassSpec
 from common.frames import DensityCloud
 from common.geometry import transform_points
+from common.sorted_keys import find_sorted
 from services.map_keeper.store import T_DELTA, T_EVICT, MapStore
 from services.map_keeper.voxels import VoxelDelta, VoxelMap, VoxelView, aggregate
 
@@ -226,11 +227,7 @@ class MapKeeper:
             changed = np.unique(np.concatenate([b[0] for b in batches])) if batches else np.zeros(0, np.int64)
             view = self.map.lookup(changed, assume_unique=True)
         if len(evicted):
-            live = np.searchsorted(self.map.keys, evicted)
-            inside = live < len(self.map.keys)
-            present = np.zeros(len(evicted), bool)
-            present[inside] = self.map.keys[live[inside]] == evicted[inside]
-            evicted = evicted[~present]
+            evicted = evicted[~find_sorted(self.map.keys, evicted)[0]]  # minus those seen again
         return view, evicted
 
     def close(self) -> None:

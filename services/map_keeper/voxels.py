@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.sorted_keys import concat_ranges, merge_positions
+from common.sorted_keys import concat_ranges, find_sorted, merge_positions
 
 BITS = 21
 BIAS = 1 << (BITS - 1)
@@ -194,8 +194,7 @@ class VoxelMap:
         for keys, slots in ((self._mk, self._ms), (self._bk, self._bs)):
             if not len(keys):
                 continue
-            pos = np.minimum(np.searchsorted(keys, u), len(keys) - 1)
-            hit = keys[pos] == u
+            hit, pos = find_sorted(keys, u)
             slot[hit] = slots[pos[hit]]
         return slot >= 0, slot
 
@@ -277,10 +276,7 @@ class VoxelMap:
         if len(keys) == 0 or len(self) == 0:
             return np.zeros(0, np.int64)
         self._merge()
-        pos = np.searchsorted(self.keys, keys)
-        inside = pos < len(self.keys)
-        hit = np.zeros(len(keys), bool)
-        hit[inside] = self.keys[pos[inside]] == keys[inside]
+        hit, pos = find_sorted(self.keys, keys)
         idx = np.unique(pos[hit])
         removed = self.keys[idx]
         if len(idx):

@@ -1,0 +1,25 @@
+"""The sorted-key helpers of the voxel stores against plain Python on random inputs."""
+from __future__ import annotations
+
+import numpy as np
+
+from common.sorted_keys import concat_ranges, find_sorted, merge_positions
+
+
+def test_find_sorted_concat_ranges_and_merge_positions_match_plain_python():
+    rng = np.random.default_rng(2)
+    for trial in range(300):
+        keys = np.unique(rng.integers(-50, 50, int(rng.integers(0, 40)))).astype(np.int64)
+        q = rng.integers(-60, 60, int(rng.integers(0, 30))).astype(np.int64)
+        hit, pos = find_sorted(keys, q)
+        assert hit.tolist() == [int(x) in set(keys.tolist()) for x in q], trial
+        assert all(keys[p] == x for p, x, h in zip(pos, q, hit, strict=True) if h)
+        assert len(keys) == 0 or ((pos >= 0) & (pos < len(keys))).all()
+        lo = rng.integers(-5, 20, int(rng.integers(0, 6)))
+        hi = lo + rng.integers(0, 5, len(lo))
+        assert concat_ranges(lo, hi).tolist() == [i for a, b in zip(lo, hi, strict=True) for i in range(a, b)]
+        side = np.setdiff1d(np.unique(q), keys)
+        dest, from_main = merge_positions(keys, side)
+        merged = np.empty(len(keys) + len(side), np.int64)
+        merged[dest], merged[from_main] = side, keys
+        assert merged.tolist() == sorted(keys.tolist() + side.tolist())
