@@ -60,6 +60,50 @@ def encode(frame: Frame) -> bytes:
     return _encoder.encode(body)
 
 
+# --- the header alone: monitors and replays --------------------------------------------------------
+
+
+class FrameHeader(msgspec.Struct):
+    """The fields every frame has, read without touching its arrays."""
+
+    schema: str
+    robot: str
+    seq: int
+    stamp_ns: int
+    frame_id: str
+
+
+_header_decoder = msgspec.msgpack.Decoder(FrameHeader)
+_raw_body = msgspec.msgpack.Decoder(dict[str, msgspec.Raw])
+
+
+def header(payload: bytes | memoryview) -> FrameHeader:
+    """schema, robot, seq, stamp_ns and frame_id of a frame, nothing else decoded or checked (a
+    latency monitor needs only the stamp of a 4 MB grid). Raises :class:`FrameError`."""
+    try:
+        return _header_decoder.decode(payload)
+    except (msgspec.DecodeError, msgspec.ValidationError) as e:
+        raise FrameError("<unknown>", "<header>", str(e)) from None
+
+
+def restamp(payload: bytes, dseq: int, dstamp_ns: int) -> bytes:
+    """The frame with ``stamp_ns`` + ``dstamp_ns``, ``seq`` + ``dseq`` and every set ``*_seq``
+    reference (≥ 0) + ``dseq``: a recording looped by a replay, each pass new to the services.
+    The other fields, arrays included, are copied as they are on the wire, not decoded."""
+    try:
+        body: dict[str, Any] = _raw_body.decode(payload)
+        h = _header_decoder.decode(payload)
+    except (msgspec.DecodeError, msgspec.ValidationError) as e:
+        raise FrameError("<unknown>", "<header>", str(e)) from None
+    body["seq"], body["stamp_ns"] = h.seq + dseq, h.stamp_ns + dstamp_ns
+    for k, v in body.items():
+        if k.endswith("_seq") and isinstance(v, msgspec.Raw):
+            ref = msgspec.msgpack.decode(v)
+            if isinstance(ref, int) and ref >= 0:
+                body[k] = ref + dseq
+    return _encoder.encode(body)
+
+
 # --- decode: the zero-copy path --------------------------------------------------------------------
 
 

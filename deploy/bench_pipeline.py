@@ -67,24 +67,12 @@ class FeedStats:
     duration_s: float = 0.0
 
 
-def retimed(data: bytes, dseq: int, dstamp_ns: int) -> bytes:
-    """The frame with ``seq`` += dseq and ``stamp_ns`` += dstamp_ns (arrays stay binary blobs)."""
-    import msgpack
-
-    body = msgpack.unpackb(data, raw=False, strict_map_key=True)
-    body["seq"] += dseq
-    body["stamp_ns"] += dstamp_ns
-    if isinstance(body.get("raw_seq"), int) and body["raw_seq"] >= 0:
-        body["raw_seq"] += dseq
-    return msgpack.packb(body, use_bin_type=True)
-
-
 class LoopFeeder:
     """Publishes the recording's sensor frames at their recorded timing for ``seconds``, looping with
     seq/stamp offsets; each put carries the send wall clock as origin (common.service.pack_origin)."""
 
     def __init__(self, recording: str | Path, seconds: float, robot: str = "r1", pass_gap_s: float = 2.0):
-        from common.codec import decode
+        from common.codec import header
         from common.keys import TOPICS, Keys
         from deploy.pipeline_run import INPUT_TOPICS
         from replay.recording import read_recording
@@ -97,7 +85,7 @@ class LoopFeeder:
         if not self.frames:
             raise ValueError(f"{recording}: no sensor frames ({', '.join(wanted)})")
         t0 = self.frames[0][1]
-        seqs = [decode(d).seq for _, _, d in self.frames]
+        seqs = [header(d).seq for _, _, d in self.frames]
         self.period_s = (self.frames[-1][1] - t0) / 1e9
         n_scans = sum(1 for k, _, _ in self.frames if k.endswith("/lidar/scan"))
         self.pass_s = self.period_s + (self.period_s / max(n_scans - 1, 1))  # one sweep after the last
@@ -109,6 +97,7 @@ class LoopFeeder:
     def __call__(self, session, stop) -> FeedStats:
         import zenoh
 
+        from common.codec import restamp
         from common.service import pack_origin
 
         pubs = {k: session.declare_publisher(k, congestion_control=zenoh.CongestionControl.DROP)
@@ -131,7 +120,7 @@ class LoopFeeder:
                         time.sleep(wait)
                     else:
                         st.late_ms_max = max(st.late_ms_max, -wait * 1e3)
-                    payload = data if st.passes == 0 else retimed(data, st.passes * self.dseq,
+                    payload = data if st.passes == 0 else restamp(data, st.passes * self.dseq,
                                                                   int(round(st.passes * (self.pass_s + self.pass_gap_s) * 1e9)))
                     pubs[key].put(payload, attachment=pack_origin(time.time_ns()))
                     st.sent[key] += 1

@@ -79,14 +79,10 @@ class _Latency:
     """
 
     def __init__(self, session, keys: Keys, topics: list[str]):
-        import msgspec
         import zenoh
 
+        from common.codec import header
         from common.service import unpack_origin
-
-        class _Stamp(msgspec.Struct):  # reads one field of a frame, skipping its arrays
-            stamp_ns: int
-        stamps = msgspec.msgpack.Decoder(_Stamp)
 
         self.counts: dict[str, int] = defaultdict(int)
         self.lat: dict[str, list[float]] = defaultdict(list)
@@ -100,7 +96,7 @@ class _Latency:
 
         def stamp_of(sample) -> int | None:
             try:
-                return stamps.decode(sample.payload.to_bytes()).stamp_ns
+                return header(sample.payload.to_bytes()).stamp_ns  # the arrays are not read
             except Exception:
                 return None
 

@@ -146,10 +146,10 @@ def test_pipeline_bench_retimes_frames_and_summarises_per_minute():
     import numpy as np
     from test_runtime import scan
 
-    from common.codec import decode, encode
-    from deploy.bench_pipeline import per_minute, retimed
+    from common.codec import decode, encode, restamp
+    from deploy.bench_pipeline import per_minute
 
-    f = decode(retimed(encode(scan(3)), 100, 10_000_000_000))
+    f = decode(restamp(encode(scan(3)), 100, 10_000_000_000))  # what the looped feed sends
     assert f.seq == 103 and f.stamp_ns == 3 * 100_000_000 + 10_000_000_000
     np.testing.assert_array_equal(f.points, scan(3).points)
     at = [0.5 * i for i in range(240)]  # a score every 0.5 s for 2 min; the second minute's are slower

@@ -179,6 +179,24 @@ def test_frame_round_trips_through_codec(model, data):
     assert _zero_copy_body(payload, (model,)) is not None
 
 
+@pytest.mark.parametrize("model", list(STRATEGIES), ids=lambda m: m.schema_id)
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@given(data=st.data(), dseq=st.integers(0, 10**6), dstamp=st.integers(0, 10**12))
+def test_the_header_reads_alone_and_a_restamped_frame_is_the_frame_with_its_seqs_and_stamp_moved(model, data, dseq, dstamp):
+    from common.codec import header as frame_header
+    from common.codec import restamp
+
+    frame = data.draw(STRATEGIES[model])
+    payload = encode(frame)
+    h = frame_header(payload)
+    assert (h.schema, h.robot, h.seq, h.stamp_ns, h.frame_id) == (frame.schema_id, frame.robot, frame.seq,
+                                                                  frame.stamp_ns, frame.frame_id)
+    moved = {"seq": frame.seq + dseq, "stamp_ns": frame.stamp_ns + dstamp}
+    moved.update({k: getattr(frame, k) + dseq for k in type(frame).model_fields
+                  if k.endswith("_seq") and getattr(frame, k) >= 0})
+    assert restamp(payload, dseq, dstamp) == encode(frame.model_copy(update=moved))  # byte for byte
+
+
 def scan(n=10, **kw):
     base = dict(robot="r1", seq=1, stamp_ns=5, frame_id="lidar", points=np.zeros((n, 3), np.float32),
                 intensity=np.zeros(n, np.float32), point_time_s=np.zeros(n, np.float32), ring=np.zeros(n, np.uint16))
