@@ -159,7 +159,7 @@ class VoxelMap:
         self._cols["class_score"] = np.zeros((capacity, self.n_classes), np.float32)
         self._free = np.zeros(0, np.int32)
         self._used = 0  # slots [0, _used) have been handed out at least once
-        self.removals = 0  # calls of remove() that freed slots: slots from before stay valid while it is unchanged
+        self.removals = 0  # removals/evictions that freed slots (_drop): slots from before stay valid while it is unchanged
 
     #: the side index is merged once it holds more than max(BUFFER_MIN, main / 8) keys
     BUFFER_MIN = 1 << 16
@@ -275,17 +275,10 @@ class VoxelMap:
         keys = np.asarray(keys, np.int64)
         if len(keys) == 0 or len(self) == 0:
             return np.zeros(0, np.int64)
-        self._merge()
         hit, pos = find_sorted(self.keys, keys)
-        idx = np.unique(pos[hit])
-        removed = self.keys[idx]
-        if len(idx):
-            self.removals += 1
-        self._free = np.concatenate([self._free, self.slots[idx]])
-        keep = np.ones(len(self.keys), bool)
-        keep[idx] = False
-        self._mk, self._ms = self._mk[keep], self._ms[keep]
-        return removed
+        gone = np.zeros(len(self._mk), bool)
+        gone[pos[hit]] = True
+        return self._drop(gone)
 
     def evict(self, center_xy: np.ndarray | None, radius_m: float | None, now_ns: int | None,
               horizon_s: float | None) -> np.ndarray:
@@ -301,12 +294,17 @@ class VoxelMap:
                 bad |= outside
         if now_ns is not None and horizon_s:
             bad |= self._cols["last_seen"][self.slots] < now_ns - int(horizon_s * 1e9)
-        if not bad.any():
+        return self._drop(bad)
+
+    def _drop(self, gone: np.ndarray) -> np.ndarray:
+        """Remove the voxels at the True positions of ``gone`` (a mask over the merged main index),
+        freeing their slots; returns their keys."""
+        if not gone.any():
             return np.zeros(0, np.int64)
-        removed = self.keys[bad]
+        removed = self._mk[gone]
         self.removals += 1
-        self._free = np.concatenate([self._free, self.slots[bad]])
-        self._mk, self._ms = self._mk[~bad], self._ms[~bad]
+        self._free = np.concatenate([self._free, self._ms[gone]])
+        self._mk, self._ms = self._mk[~gone], self._ms[~gone]
         return removed
 
     def _far(self, k: np.ndarray, cx: float, cy: float, r: float) -> np.ndarray:
