@@ -73,7 +73,7 @@ class GroundModel:
         self.fits = 0
         self.version = 0  # bumped by every refit
         self.changed: set[tuple[int, int]] = set()  # tiles whose plane (in ``planes``) changed, came or went since take_changed()
-        self._lut: tuple | None = None  # (version, x0, y0, lut, P) of height()
+        self._lut: tuple | None = None  # (version, x0, y0, lut, P) of height(): planes change only in a refit
 
     def tile_of(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return np.floor(np.asarray(x) / self.s.tile_m).astype(np.int64), np.floor(np.asarray(y) / self.s.tile_m).astype(np.int64)
@@ -168,14 +168,14 @@ class GroundModel:
         if not self.planes:
             return out
         tx, ty = self.tile_of(x, y)
-        if self._lut is None or self._lut[0] != (self.version, len(self.planes)):
+        if self._lut is None or self._lut[0] != self.version:
             keys = np.array(list(self.planes), np.int64).reshape(-1, 2)
             P = np.array(list(self.planes.values()))
             # dense lookup over the bounding box of known tiles, kept until the planes change
             x0, y0 = keys[:, 0].min(), keys[:, 1].min()
             lut = np.full((keys[:, 0].max() - x0 + 1, keys[:, 1].max() - y0 + 1), -1, np.int64)
             lut[keys[:, 0] - x0, keys[:, 1] - y0] = np.arange(len(keys))
-            self._lut = ((self.version, len(self.planes)), x0, y0, lut, P)
+            self._lut = (self.version, x0, y0, lut, P)
         _, x0, y0, lut, P = self._lut
         w, h = lut.shape
         ix, iy = tx - x0, ty - y0
