@@ -92,10 +92,10 @@ def restamp(payload: bytes, dseq: int, dstamp_ns: int) -> bytes:
     The other fields, arrays included, are copied as they are on the wire, not decoded."""
     try:
         body: dict[str, Any] = _raw_body.decode(payload)
-        h = _header_decoder.decode(payload)
-    except (msgspec.DecodeError, msgspec.ValidationError) as e:
+        seq, stamp = (msgspec.msgpack.decode(body[k], type=int) for k in ("seq", "stamp_ns"))
+    except (msgspec.DecodeError, msgspec.ValidationError, KeyError) as e:
         raise FrameError("<unknown>", "<header>", str(e)) from None
-    body["seq"], body["stamp_ns"] = h.seq + dseq, h.stamp_ns + dstamp_ns
+    body["seq"], body["stamp_ns"] = seq + dseq, stamp + dstamp_ns
     for k, v in body.items():
         if k.endswith("_seq") and isinstance(v, msgspec.Raw):
             ref = msgspec.msgpack.decode(v)
