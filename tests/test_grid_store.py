@@ -1,7 +1,8 @@
-"""The grid publisher's voxel store (a sorted main run plus a side buffer of new keys, evicted
-voxels as dead slots, merged now and then) holds exactly what a dictionary of voxels holds after
-every update — read without merging (``key_order`` / ``col`` / ``range_slots``, what the grid
-builder uses) and through the merged key-order arrays — and reports the same membership changes."""
+"""The grid publisher's voxel store (attributes by slot; a sorted key index of a main run plus a
+side buffer of new keys, evicted voxels as dead entries, the index rebuilt now and then and the
+freed slots reused) holds exactly what a dictionary of voxels holds after every update — read
+without merging (``key_order`` / ``col`` / ``range_slots``, what the grid builder uses) and through
+the merged key-order arrays — and reports the same membership changes."""
 from __future__ import annotations
 
 import numpy as np
@@ -41,7 +42,7 @@ def test_the_buffered_store_equals_a_dictionary_over_random_updates_evictions_an
     rng = np.random.default_rng(3)
     st, ref, min_hits = VoxelStore(), {}, 2
     seen = np.zeros((0, 3), np.int64)
-    merged_states = 0
+    merged_states = reused = 0
     for seq in range(120):
         full = seq == 70
         if seq in (0, 70):
@@ -59,10 +60,12 @@ def test_the_buffered_store_equals_a_dictionary_over_random_updates_evictions_an
         ev = np.concatenate(evk)
         up = _update(rng, ijk, seq, ev, full=full)
         before = {} if full else dict(ref)
+        free_before = len(st._free)
         st.apply(up, min_hits=min_hits)
+        reused += 0 < len(st._free) < free_before  # new voxels took the slots of evicted ones
         ref = apply_to_model({} if full else ref, up, ijk, ev)
         seen = np.concatenate([seen, ijk])[-5000:]
-        merged_states += st._n == st._m
+        merged_states += not len(st._bk) and not st._dead_entries()
         # read without merging: the live slots in key order
         slots = st.key_order()
         keys = st.col("keys")[slots]
@@ -96,6 +99,7 @@ def test_the_buffered_store_equals_a_dictionary_over_random_updates_evictions_an
                    zip(st.ijk().tolist(), st.density_max, st.p_plants, st.class_id, st.hits, strict=True)}
             assert got == ref
     assert merged_states < 100  # the buffer was really in use most of the time
+    assert reused > 5
 
 
 def test_the_voxels_of_a_few_ground_tiles_are_found_by_key_ranges_exactly():

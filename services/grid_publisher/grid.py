@@ -66,16 +66,20 @@ class VoxelStore:
     """The grid publisher's copy of the map: packed keys plus per-voxel attributes.
 
     Storage (so that applying an update costs O(update · log map), amortised, not O(map)): the
-    attribute arrays are filled up to ``_n`` physical slots (with spare capacity); slots
-    [0, ``_m``) are the *main* run, sorted by key; new voxels are appended after it and indexed by
-    a small sorted side buffer (``_bk`` keys, ``_bi`` their slots). Evicted voxels become dead
-    slots (``_alive`` False); re-inserting an evicted main key revives its slot. When the buffer
-    exceeds 1/8 of the main run, or dead slots 1/8 of all slots, everything alive is merged into
-    one sorted main run (amortised geometric).
+    attribute arrays are indexed by *slot* and a voxel keeps its slot while it lives, so nothing
+    ever moves them but growth. A sorted key index finds the slots: a *main* run (``_mk`` keys,
+    ``_ms`` slots) plus a small sorted side buffer of new keys (``_bk``, ``_bi``). Evicted voxels of
+    the main run stay in it as dead entries (``_alive`` False), and re-inserting such a key revives
+    its slot; evicted buffer keys leave the buffer. When the buffer exceeds 1/8 of the main run, or
+    the dead entries 1/8 of all, the index alone is rebuilt from the live voxels (one sorted run)
+    and the dead slots go to a free list that new voxels take first. Rebuilding the attribute
+    arrays in key order instead cost 70–220 ms at 1.4 M voxels, twice per 100 updates: the pipeline's
+    latency tail.
 
     Public arrays ``keys``, ``ijk_``, ``density_max``, ``p_plants``, ``class_id``, ``hits`` are the
-    voxels in key order (reading them merges first). :meth:`col` gives the physical arrays (no
-    merge) that :meth:`key_order` / :meth:`range_slots` index — what the grid builder uses.
+    voxels in key order (gathered, after a merge). :meth:`col` gives the physical arrays (by slot,
+    dead and free slots included) that :meth:`key_order` / :meth:`range_slots` index — what the
+    grid builder uses.
     """
 
     FIELDS = ("ijk_", "density_max", "p_plants", "class_id", "hits")
@@ -96,68 +100,72 @@ class VoxelStore:
     def clear(self) -> None:
         self._a = self._alloc(0)
         self._alive = np.zeros(0, bool)
-        self._n = self._m = self._live = 0
-        self._bk = np.zeros(0, np.int64)
-        self._bi = np.zeros(0, np.int64)
+        self._n = self._live = 0           # slots handed out (live, dead or free); live voxels
+        self._mk = np.zeros(0, np.int64)   # main index: sorted keys (dead entries included) ...
+        self._ms = np.zeros(0, np.int64)   # ... and their slots
+        self._bk = np.zeros(0, np.int64)   # side buffer: sorted new keys (all live) ...
+        self._bi = np.zeros(0, np.int64)   # ... and their slots
+        self._free = np.zeros(0, np.int64)  # slots no index entry refers to
 
     def __len__(self) -> int:
         return self._live
 
+    def _dead_entries(self) -> int:
+        return len(self._mk) + len(self._bk) - self._live
+
     def col(self, name: str) -> np.ndarray:
-        """Physical array ``name`` (slots [0, _n), dead ones included; no merge)."""
+        """Physical array ``name`` (slots [0, _n), dead and free ones included; no merge)."""
         return self._a[name][:self._n]
 
     def live_ijk(self) -> np.ndarray:
         """(M, 3) ijk of the live voxels in slot order (no merge, no sort)."""
-        ijk = self._a["ijk_"][:self._n]
-        return ijk if self._live == self._n else ijk[self._alive[:self._n]]
+        return self._a["ijk_"][:self._n][self._alive[:self._n]]
+
+    def _main_live(self) -> tuple[np.ndarray, np.ndarray]:
+        """(keys, slots) of the live entries of the main run, in key order."""
+        if len(self._mk) + len(self._bk) == self._live:
+            return self._mk, self._ms
+        ok = self._alive[self._ms]
+        return self._mk[ok], self._ms[ok]
 
     def key_order(self) -> np.ndarray:
         """Slots of the live voxels in key order (a merge of the main run and the buffer; O(map))."""
-        ma = np.flatnonzero(self._alive[:self._m]) if self._live < self._m + len(self._bk) else np.arange(self._m)
+        mk, ms = self._main_live()
         if not len(self._bk):
-            return ma
-        dest, mask = merge_positions(self._a["keys"][ma], self._bk)
+            return ms
+        dest, mask = merge_positions(mk, self._bk)
         out = np.empty(len(mask), np.int64)
         out[dest] = self._bi
-        out[mask] = ma
+        out[mask] = ms
         return out
 
     def range_slots(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         """Slots of the live voxels with lo[q] ≤ key ≤ hi[q] for the disjoint sorted ranges q, in key order."""
-        mk = self._a["keys"][:self._m]
         parts = []
-        for keys, base in ((mk, None), (self._bk, self._bi)):
+        for keys, slots in ((self._mk, self._ms), (self._bk, self._bi)):
             idx = concat_ranges(np.searchsorted(keys, lo, "left"), np.searchsorted(keys, hi, "right"))
-            if not len(idx):
-                continue
-            parts.append(idx if base is None else base[idx])
+            if len(idx):
+                parts.append(slots[idx])
         if not parts:
             return np.zeros(0, np.int64)
         idx = np.concatenate(parts)
         if len(parts) > 1:
             idx = idx[np.argsort(self._a["keys"][idx], kind="stable")]
-        return idx[self._alive[idx]] if self._live < self._m + len(self._bk) else idx
+        return idx[self._alive[idx]] if self._dead_entries() else idx
 
     def compact(self) -> None:
-        """Merge the buffer into the main run and drop dead slots."""
-        if self._n == self._m and self._live == self._m:
+        """Merge the buffer into the main run and drop the dead entries (their slots become free)."""
+        if not len(self._bk) and not self._dead_entries():
             return
         order = self.key_order()
-        n = len(order)
-        new = self._alloc(n + max(n // 4, 1024))
-        for f, a in self._a.items():
-            new[f][:n] = a[order]
-        self._a = new
-        self._alive = np.zeros(len(new["keys"]), bool)
-        self._alive[:n] = True
-        self._n = self._m = self._live = n
+        self._mk, self._ms = self._a["keys"][order], order
         self._bk = np.zeros(0, np.int64)
         self._bi = np.zeros(0, np.int64)
+        self._free = np.flatnonzero(~self._alive[:self._n])
 
     def _sorted(self, name: str) -> np.ndarray:
         self.compact()
-        return self._a[name][:self._n]
+        return self._a[name][self._ms]
 
     keys = property(lambda self: self._sorted("keys"))
     ijk_ = property(lambda self: self._sorted("ijk_"))
@@ -169,6 +177,25 @@ class VoxelStore:
     def ijk(self) -> np.ndarray:
         """(M, 3) int32 voxel indices, in key order."""
         return self.ijk_
+
+    def _new_slots(self, k: int) -> np.ndarray:
+        """``k`` slots for new voxels: free ones first, then fresh ones (growing geometrically)."""
+        take = min(k, len(self._free))
+        got = self._free[:take]
+        self._free = self._free[take:]
+        rest = k - take
+        if rest:
+            if self._n + rest > len(self._alive):
+                cap = max(2 * len(self._alive), self._n + rest, 1024)
+                new = self._alloc(cap)
+                for f, a in self._a.items():
+                    new[f][:self._n] = a[:self._n]
+                na = np.zeros(cap, bool)
+                na[:self._n] = self._alive[:self._n]
+                self._a, self._alive = new, na
+            got = np.concatenate([got, np.arange(self._n, self._n + rest)])
+            self._n += rest
+        return got
 
     def apply(self, up: MapUpdate, min_hits: int = 1) -> np.ndarray | None:
         """Apply one update; returns the (M, 3) ijk of the voxels that can change a cell (None =
@@ -202,12 +229,11 @@ class VoxelStore:
             self.clear()
             everything = True
         A, alive = self._a, self._alive
-        mk = A["keys"][:self._m]
         ev = pack_ijk(up.evicted_ijk) if len(up.evicted_ijk) else np.zeros(0, np.int64)
         member, sign = [np.zeros((0, 3), np.int64)], [np.zeros(0, np.int8)]
-        if len(ev) and self._live:  # evictions: dead slots (main run) / out of the buffer
-            in_m, pm = find_sorted(mk, ev)
-            hm = np.unique(pm[in_m])
+        if len(ev) and self._live:  # evictions: dead entries (main run) / out of the buffer
+            in_m, pm = find_sorted(self._mk, ev)
+            hm = self._ms[np.unique(pm[in_m])]
             hm = hm[alive[hm]]
             in_b, pb = find_sorted(self._bk, ev)
             hb = np.unique(pb[in_b])
@@ -223,12 +249,13 @@ class VoxelStore:
                     self._bk, self._bi = np.delete(self._bk, hb), np.delete(self._bi, hb)
         vals = {"ijk_": up.ijk[sel].astype(np.int32), "density_max": up.density_max_kg_m2[sel], "p_plants": up.p_plants[sel],
                 "class_id": up.class_id[sel], "hits": up.hits[sel]}
-        inm, at = find_sorted(mk, new_keys)
+        inm, at = find_sorted(self._mk, new_keys)
+        ms_at = self._ms[at] if len(self._ms) else np.zeros(len(new_keys), np.int64)
         am = inm.copy()
-        am[inm] = alive[at[inm]]
+        am[inm] = alive[ms_at[inm]]
         inb, bt = find_sorted(self._bk, new_keys)
         found = am | inb
-        slot = np.where(am, at, self._bi[bt] if len(self._bk) else 0)
+        slot = np.where(am, ms_at, self._bi[bt] if len(self._bk) else 0)
         differs = np.zeros(len(new_keys), bool)  # re-observed voxels whose grid-relevant state changed
         if found.any():  # re-observed voxels: overwritten in place
             s = slot[found]
@@ -242,36 +269,28 @@ class VoxelStore:
             for f, v in vals.items():
                 A[f][s] = v[found]
         fresh = ~found
-        if fresh.any():  # new voxels: revive a dead main slot, else appended and indexed by the buffer
+        if fresh.any():  # new voxels: revive a dead main entry, else a new slot indexed by the buffer
             member.append(vals["ijk_"][fresh][vals["hits"][fresh] >= min_hits].astype(np.int64))
             sign.append(np.ones(len(member[-1]), np.int8))
             rev = inm & ~am
             if rev.any():
-                s = at[rev]
+                s = ms_at[rev]
                 for f, v in vals.items():
                     A[f][s] = v[rev]
                 alive[s] = True
             app = fresh & ~rev
             k = int(app.sum())
             if k:
-                if self._n + k > len(alive):  # grow geometrically
-                    cap = max(2 * len(alive), self._n + k, 1024)
-                    new = self._alloc(cap)
-                    for f, a in A.items():
-                        new[f][:self._n] = a[:self._n]
-                    na = np.zeros(cap, bool)
-                    na[:self._n] = alive[:self._n]
-                    self._a, self._alive = A, alive = new, na
-                s = np.arange(self._n, self._n + k)
+                s = self._new_slots(k)
+                A, alive = self._a, self._alive  # growth replaces the arrays
                 A["keys"][s] = new_keys[app]
                 for f, v in vals.items():
                     A[f][s] = v[app]
                 alive[s] = True
                 pos = np.searchsorted(self._bk, new_keys[app])
                 self._bk, self._bi = np.insert(self._bk, pos, new_keys[app]), np.insert(self._bi, pos, s)
-                self._n += k
             self._live += int(fresh.sum())
-        if len(self._bk) > self._m // 8 or self._n - self._live > self._n // 8:
+        if len(self._bk) > len(self._mk) // 8 or self._dead_entries() > (len(self._mk) + len(self._bk)) // 8:
             self.compact()
         self.last_membership_ijk = np.concatenate(member)
         self.last_membership_sign = np.concatenate(sign)
