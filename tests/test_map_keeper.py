@@ -191,26 +191,37 @@ def test_eviction_by_radius_keeps_memory_bounded_over_a_long_drive():
 
 
 def test_eviction_by_key_ranges_gives_exactly_the_voxels_beyond_the_radius():
-    """evict() finds the circle with one key range per row and tests only a rim exactly: it must
-    evict exactly the voxels whose centre the direct test puts beyond the radius."""
+    """evict() finds the circle with one key range per row of each index (main and side, unmerged)
+    and tests only a rim exactly: it must evict exactly the voxels whose centre the direct test
+    puts beyond the radius."""
     rng = np.random.default_rng(8)
+    both = 0
     for trial in range(150):
         vs = float(rng.choice([0.05, 0.1, 0.2]))
         m = VoxelMap(vs, C)
+        m.BUFFER_MIN = 10**9  # merged only where this test says
         n = int(rng.integers(0, 2000))
         ijk = np.unique(np.column_stack([rng.integers(-300, 300, n), rng.integers(-300, 300, n),
                                          rng.integers(-5, 5, n)]), axis=0)
-        m.apply(aggregate((ijk + 0.5) * vs, np.ones(len(ijk), np.float32), np.full(len(ijk), 0.5, np.float32),
-                          np.full((len(ijk), C), 1.0 / C, np.float32), np.ones(len(ijk), bool), 1, vs))
+        ijk = ijk[rng.permutation(len(ijk))]
+        half = len(ijk) // 2
+        for step, part in enumerate((ijk[:half], ijk[half:])):  # the first half in the main index (mostly),
+            m.apply(aggregate((part + 0.5) * vs, np.ones(len(part), np.float32),  # the second in the side one
+                              np.full(len(part), 0.5, np.float32), np.full((len(part), C), 1.0 / C, np.float32),
+                              np.ones(len(part), bool), 1, vs))
+            if step == 0 and trial % 3:
+                m._merge()
         cx, cy = rng.uniform(-30, 30, 2)
         r = float(rng.choice([rng.uniform(0.01, 40.0), 10.0, 5.05]))
-        keys = m.keys.copy()
+        keys = np.union1d(m._mk, m._bk)
+        both += len(m._mk) > 0 and len(m._bk) > 0
         c = unpack_keys(keys).astype(np.int64)
         x, y = (c[:, 0] + 0.5) * vs - cx, (c[:, 1] + 0.5) * vs - cy
         want = keys[x * x + y * y > r * r]
         gone = m.evict(np.array([cx, cy]), r, None, None)
         assert gone.tolist() == want.tolist(), trial
         assert m.keys.tolist() == np.setdiff1d(keys, want).tolist()
+    assert both > 40
 
 
 def test_eviction_by_age_horizon():
@@ -224,34 +235,39 @@ def test_eviction_by_age_horizon():
 
 
 def test_take_changes_gives_the_current_state_of_every_changed_voxel_through_evictions_and_slot_reuse():
-    """The changed voxels come from the slots the map update returned when nothing was removed
-    since, else from a search of the index: either way exactly the present voxels among those the
-    clouds since the last call touched, with their current values, whatever evictions happened
-    before, between or after the clouds (freed slots are handed to the next new voxels)."""
+    """The changed voxels of one cloud come from the slots the map update returned (minus the
+    voxels evicted since), those of several clouds from a search of the index: either way exactly
+    the present voxels among those the clouds since the last call touched, with their current
+    values, whatever evictions happened before, between or after the clouds (freed slots are
+    handed to the next new voxels)."""
     rng = np.random.default_rng(21)
     k = keeper(radius_m=3.0, evict_every_s=0.0)
     fields = ("ijk", "hits", "density_max_kg_m2", "density_mean_kg_m2", "p_plants", "class_id", "last_seen_ns")
-    seq, fast, seen = 0, 0, 0
+    seq, seen, evicted_back = 0, 0, 0
+    paths = {"slots": 0, "slots minus evicted": 0, "search": 0}
     for step in range(60):
-        touched = []
+        touched, evicted = [], []
         for _ in range(int(rng.integers(1, 3))):  # one or two clouds per update
             centre = rng.uniform(-4, 4, 2)
             if rng.random() < 0.5:  # an eviction before this cloud
-                k.evict(centre, seq * 100_000_000, force=True)
+                evicted.append(k.evict(centre, seq * 100_000_000, force=True))
             pts = np.column_stack([rng.uniform(-3, 3, (300, 2)) + centre, rng.uniform(0, 1, 300)])
             k.ingest(cloud(pts, float(rng.uniform(0, 50)), plants_p=float(rng.uniform()), seq=seq))
             touched.append(np.unique(pack_ijk(np.floor(pts / 0.1).astype(np.int64))))
             seq += 1
         if rng.random() < 0.4:  # an eviction after the clouds
-            k.evict(rng.uniform(-4, 4, 2), seq * 100_000_000, force=True)
-        fast += len(touched) == 1 and k._changed[0][2] == k.map.removals
-        view, _ = k.take_changes()
+            evicted.append(k.evict(rng.uniform(-4, 4, 2), seq * 100_000_000, force=True))
+        paths["search" if len(touched) > 1 else "slots" if k._changed[0][2] == k.map.removals else "slots minus evicted"] += 1
+        view, gone = k.take_changes()
         want = k.map.lookup(np.unique(np.concatenate(touched)))
+        ev = np.unique(np.concatenate(evicted)) if evicted else np.zeros(0, np.int64)
+        assert gone.tolist() == ev[~np.isin(ev, k.map.keys)].tolist()  # evicted since, minus those back
+        evicted_back += int(np.isin(ev, k.map.keys).sum())
         assert len(view) == len(want)
         seen += len(view)
         for f in fields:
             np.testing.assert_array_equal(getattr(view, f), getattr(want, f), err_msg=f"{f} at step {step}")
-    assert 5 < fast < 55 and seen > 5000  # both ways were taken
+    assert min(paths.values()) > 5 and seen > 5000 and evicted_back > 5, paths  # every way was taken
 
 
 def test_box_query_returns_exactly_the_voxels_inside():

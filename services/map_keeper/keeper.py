@@ -217,17 +217,28 @@ class MapKeeper:
         """Voxels changed since the last call (current state) and keys evicted since then (minus
         those seen again)."""
         batches, self._changed = self._changed, []
-        evicted = np.unique(np.concatenate(self._evicted)) if self._evicted else np.zeros(0, np.int64)
-        self._evicted = []
-        if len(batches) == 1 and batches[0][2] == self.map.removals:
-            # one cloud per update (the default) and nothing removed since: its delta keys are sorted
-            # and unique and its slots still theirs, so no second search of the index (~10 % of CPU)
-            view = self.map.view_of(batches[0][0], batches[0][1])
+        ev, self._evicted = self._evicted, []
+        # each eviction's keys are sorted and unique already (~40 k once a second at 1.4 M voxels)
+        evicted = ev[0] if len(ev) == 1 else np.unique(np.concatenate(ev)) if ev else np.zeros(0, np.int64)
+        gone = self.map.removed_since(batches[0][2]) if len(batches) == 1 else None
+        if gone is not None:
+            # one cloud per update (the default): its delta keys are sorted and unique, and the slots
+            # of those not evicted since (no cloud came after it to re-insert one) are still theirs,
+            # so no second search of the index (~10 % of CPU, and 15 ms once a second at 1.4 M voxels)
+            keys, slots = batches[0][0], batches[0][1]
+            if len(gone):
+                keep = ~find_sorted(gone, keys)[0]
+                keys, slots = keys[keep], slots[keep]
+            view = self.map.view_of(keys, slots)
         else:
             changed = np.unique(np.concatenate([b[0] for b in batches])) if batches else np.zeros(0, np.int64)
-            view = self.map.lookup(changed, assume_unique=True)
+            found, slots = self.map.find(changed)
+            keys = changed[found]
+            view = self.map.view_of(keys, slots[found])
         if len(evicted):
-            evicted = evicted[~find_sorted(self.map.keys, evicted)[0]]  # minus those seen again
+            # minus those seen again: a key evicted and then re-inserted came in a later cloud, so
+            # it is among the changed voxels present now (keys), no search of the whole map
+            evicted = evicted[~find_sorted(keys, evicted)[0]]
         return view, evicted
 
     def close(self) -> None:

@@ -159,10 +159,13 @@ class VoxelMap:
         self._cols["class_score"] = np.zeros((capacity, self.n_classes), np.float32)
         self._free = np.zeros(0, np.int32)
         self._used = 0  # slots [0, _used) have been handed out at least once
-        self.removals = 0  # removals/evictions that freed slots (_drop): slots from before stay valid while it is unchanged
+        self.removals = 0  # removals/evictions that freed slots (_drop)
+        self._drops: list[tuple[int, np.ndarray]] = []  # the last few drops: (removals after it, keys removed)
 
     #: the side index is merged once it holds more than max(BUFFER_MIN, main / 8) keys
     BUFFER_MIN = 1 << 16
+    #: drops remembered for :meth:`removed_since`
+    DROPS_KEPT = 8
 
     # the key index ----------------------------------------------------------------------------
     @property
@@ -275,36 +278,47 @@ class VoxelMap:
         keys = np.asarray(keys, np.int64)
         if len(keys) == 0 or len(self) == 0:
             return np.zeros(0, np.int64)
-        hit, pos = find_sorted(self.keys, keys)
-        gone = np.zeros(len(self._mk), bool)
-        gone[pos[hit]] = True
-        return self._drop(gone)
+        pos = []
+        for index in (self._mk, self._bk):
+            hit, p = find_sorted(index, keys)
+            pos.append(np.unique(p[hit]))
+        return self._drop(*pos)
 
     def evict(self, center_xy: np.ndarray | None, radius_m: float | None, now_ns: int | None,
               horizon_s: float | None) -> np.ndarray:
         """Remove the voxels farther than ``radius_m`` (horizontal, voxel centre, metres) from
-        ``center_xy`` or last seen more than ``horizon_s`` before ``now_ns``; returns their keys."""
+        ``center_xy`` or last seen more than ``horizon_s`` before ``now_ns``; returns their keys
+        (sorted). The radius alone reads only the keys near the circle (O(rows · log map + rim) per
+        index, no merge); an age limit reads every voxel's stamp."""
         if len(self) == 0:
             return np.zeros(0, np.int64)
-        self._merge()
-        bad = np.zeros(len(self.keys), bool)
-        if center_xy is not None and radius_m:
-            outside = self._outside_radius(float(center_xy[0]), float(center_xy[1]), float(radius_m))
-            if outside is not None:
-                bad |= outside
+        radius = center_xy is not None and bool(radius_m)
         if now_ns is not None and horizon_s:
-            bad |= self._cols["last_seen"][self.slots] < now_ns - int(horizon_s * 1e9)
-        return self._drop(bad)
-
-    def _drop(self, gone: np.ndarray) -> np.ndarray:
-        """Remove the voxels at the True positions of ``gone`` (a mask over the merged main index),
-        freeing their slots; returns their keys."""
-        if not gone.any():
+            self._merge()
+            bad = self._cols["last_seen"][self._ms] < now_ns - int(horizon_s * 1e9)
+            if radius:
+                bad[self._outside_radius(self._mk, float(center_xy[0]), float(center_xy[1]), float(radius_m))] = True
+            return self._drop(np.flatnonzero(bad), np.zeros(0, np.int64))
+        if not radius:
             return np.zeros(0, np.int64)
-        removed = self._mk[gone]
+        c = (float(center_xy[0]), float(center_xy[1]), float(radius_m))
+        return self._drop(self._outside_radius(self._mk, *c), self._outside_radius(self._bk, *c))
+
+    def _drop(self, main_pos: np.ndarray, side_pos: np.ndarray) -> np.ndarray:
+        """Remove the voxels at the (sorted, unique) positions ``main_pos`` of the main index and
+        ``side_pos`` of the side index, freeing their slots; returns their keys, sorted."""
+        if not len(main_pos) and not len(side_pos):
+            return np.zeros(0, np.int64)
+        removed = np.concatenate([self._mk[main_pos], self._bk[side_pos]])
+        if len(main_pos) and len(side_pos):
+            removed.sort()
         self.removals += 1
-        self._free = np.concatenate([self._free, self._ms[gone]])
-        self._mk, self._ms = self._mk[~gone], self._ms[~gone]
+        self._drops = self._drops[-(self.DROPS_KEPT - 1):] + [(self.removals, removed)]
+        self._free = np.concatenate([self._free, self._ms[main_pos], self._bs[side_pos]])
+        if len(main_pos):
+            self._mk, self._ms = np.delete(self._mk, main_pos), np.delete(self._ms, main_pos)
+        if len(side_pos):
+            self._bk, self._bs = np.delete(self._bk, side_pos), np.delete(self._bs, side_pos)
         return removed
 
     def _far(self, k: np.ndarray, cx: float, cy: float, r: float) -> np.ndarray:
@@ -313,13 +327,15 @@ class VoxelMap:
         y = (((k >> BITS) & MASK) - BIAS + 0.5) * self.voxel_size_m - cy
         return x * x + y * y > r * r
 
-    def _outside_radius(self, cx: float, cy: float, r: float) -> np.ndarray | None:
-        """Mask over the main index of the voxels :meth:`_far` from (cx, cy), or None when there is
-        none. Keys sort by i, then j, so the voxels of row i inside the circle are one key range:
-        per row, the range well inside is kept and the one well outside evicted unseen, and only a
-        rim of two voxels each side gets the exact test. That is O(rows · log map + rim) instead of
-        decoding every key (32–42 ms once a second at 1.4 M voxels), and the same answer."""
-        k, vs = self._mk, self.voxel_size_m
+    def _outside_radius(self, k: np.ndarray, cx: float, cy: float, r: float) -> np.ndarray:
+        """Positions (sorted) in the sorted keys ``k`` of the voxels :meth:`_far` from (cx, cy).
+        Keys sort by i, then j, so the voxels of row i inside the circle are one key range: per row,
+        the range well inside is kept and everything between two rows' ranges is out, and only a
+        rim of two voxels each side gets the exact test. That is O(rows · log map + rim + out)
+        instead of decoding every key (32–42 ms once a second at 1.4 M voxels), and the same answer."""
+        if not len(k):
+            return np.zeros(0, np.int64)
+        vs = self.voxel_size_m
         i = np.arange(int(np.floor((cx - r) / vs)) - 1, int(np.ceil((cx + r) / vs)) + 2, dtype=np.int64)
         i = i[(i >= -BIAS) & (i < BIAS)]
         dx = (i + 0.5) * vs - cx
@@ -334,17 +350,11 @@ class VoxelMap:
         lo_out, hi_out = at(ja - 2, -BIAS, "left"), at(jb + 2, BIAS - 1, "right")
         lo_in = np.clip(at(ja + 2, -BIAS, "left"), lo_out, hi_out)
         hi_in = np.clip(at(jb - 2, BIAS - 1, "right"), lo_in, hi_out)
-        rim = np.concatenate([concat_ranges(lo_out, lo_in), concat_ranges(hi_in, hi_out)])
-        rim_kept = rim[~self._far(k[rim], cx, cy, r)]
-        if int((hi_in - lo_in).sum()) + len(rim_kept) == len(k):
-            return None
-        full = hi_in > lo_in
-        mark = np.zeros(len(k) + 1, np.int8)  # +1 at each inner range's start, -1 at its end (disjoint ranges)
-        mark[lo_in[full]] += 1
-        mark[hi_in[full]] -= 1
-        out = np.cumsum(mark[:-1], dtype=np.int8) == 0
-        out[rim_kept] = False
-        return out
+        # outside the inner ranges: the gaps between them (rows in order, ranges disjoint), rim included
+        gaps = concat_ranges(np.r_[0, hi_in], np.r_[lo_in, len(k)])
+        if not len(gaps):
+            return gaps
+        return gaps[self._far(k[gaps], cx, cy, r)]
 
     # reads ------------------------------------------------------------------------------------
     def lookup(self, keys: np.ndarray, assume_unique: bool = False) -> VoxelView:
@@ -373,9 +383,25 @@ class VoxelMap:
     def everything(self) -> VoxelView:
         return self._view(self.keys, self.slots)
 
+    def find(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(present, slot) of the sorted unique ``keys`` (no merge; slot −1 where absent)."""
+        return self._find(np.asarray(keys, np.int64))
+
+    def removed_since(self, removals: int) -> np.ndarray | None:
+        """Keys (sorted, unique) removed since :attr:`removals` was ``removals``; None when that is
+        further back than the drops remembered."""
+        if removals == self.removals:
+            return np.zeros(0, np.int64)
+        if removals < self.removals - len(self._drops):
+            return None
+        since = [k for n, k in self._drops if n > removals]
+        return since[0] if len(since) == 1 else np.unique(np.concatenate(since))
+
     def view_of(self, keys: np.ndarray, slots: np.ndarray) -> VoxelView:
-        """The voxels of sorted ``keys`` whose ``slots`` :meth:`apply` returned, no search (the
-        caller checks that :attr:`removals` has not changed since)."""
+        """The voxels of sorted ``keys`` whose ``slots`` :meth:`apply` returned, no search. A voxel
+        keeps its slot while it is in the map, so these are valid for every key not removed since
+        that apply (:meth:`removed_since`) and not inserted again by a later one: the caller leaves
+        those out."""
         return self._view(np.asarray(keys, np.int64), np.asarray(slots, np.int32))
 
     def _view(self, keys: np.ndarray, s: np.ndarray) -> VoxelView:
