@@ -192,6 +192,11 @@ class GridPublisher(Service):
                     and self._may_publish(time.monotonic())):
                 self._build_and_publish()  # the first pose for a map that had nothing to centre on
 
+    def _latency_origin_ns(self) -> int | None:
+        """The latency origin a grid carries: that of the newest map update in it; None before any
+        map update (publish() then uses the origin of the input being handled)."""
+        return self._map_origin_ns if self._map_seen else None
+
     def _centre(self) -> np.ndarray | None:
         if self.pose_xy_yaw is not None:
             return self.pose_xy_yaw
@@ -219,7 +224,7 @@ class GridPublisher(Service):
         self.coalesced += self._folded
         self._folded = 0
         now = time.monotonic()
-        self.publish("grid", self.latest_bytes, origin_ns=self._map_origin_ns if self._map_seen else None)
+        self.publish("grid", self.latest_bytes, origin_ns=self._latency_origin_ns())
         self.last_pub = now
         self._tat = max(self._tat, now) + 1.0 / self.max_hz
         return True
@@ -237,7 +242,7 @@ class GridPublisher(Service):
                 self._build_and_publish()
             return
         if now - self.last_pub >= self.idle_republish_s:
-            self.publish("grid", self.latest_bytes, origin_ns=self._map_origin_ns if self._map_seen else None)
+            self.publish("grid", self.latest_bytes, origin_ns=self._latency_origin_ns())
             self.last_pub = now
 
     def on_query(self, name: str, params: dict[str, str], payload: bytes | None) -> bytes | Grid:
