@@ -138,15 +138,17 @@ def per_minute(at_s: list[float], latencies_ms: list[float], resources: dict, se
     that minute (``at_s``: arrival, s since the start), RSS summed over the processes (each one's
     max in the minute), and each process's mean CPU %. The camera's work per frame is fixed (the
     same recorded frames every pass), so its CPU % following the others tells a slower host from a
-    pipeline whose work grows."""
+    pipeline whose work grows. The last minute also takes what came after the run's end (the
+    drain): its scores and its resource samples alike."""
     out = []
     minutes = max(1, int(np.ceil(seconds / 60.0)))
     at, lat = np.asarray(at_s, float), np.asarray(latencies_ms, float)
     for m in range(minutes):
-        chunk = lat[(at >= m * 60) & (at < (m + 1) * 60)] if m < minutes - 1 else lat[at >= m * 60]
+        end = (m + 1) * 60 if m < minutes - 1 else np.inf
+        chunk = lat[(at >= m * 60) & (at < end)]
         rss, cpu = 0.0, {}
         for name, samples in resources.items():
-            inside = [(c, r) for (t, c, r) in samples if m * 60 <= t < (m + 1) * 60]
+            inside = [(c, r) for (t, c, r) in samples if m * 60 <= t < end]
             rss += max(r for _, r in inside) if inside else 0.0
             if inside:
                 cpu[name] = round(float(np.mean([c for c, _ in inside])), 1)

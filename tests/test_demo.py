@@ -152,9 +152,11 @@ def test_pipeline_bench_retimes_frames_and_summarises_per_minute():
     f = decode(restamp(encode(scan(3)), 100, 10_000_000_000))  # what the looped feed sends
     assert f.seq == 103 and f.stamp_ns == 3 * 100_000_000 + 10_000_000_000
     np.testing.assert_array_equal(f.points, scan(3).points)
-    at = [0.5 * i for i in range(240)]  # a score every 0.5 s for 2 min; the second minute's are slower
+    at = [0.5 * i for i in range(244)]  # a score every 0.5 s for 2 min + a 2 s drain; the second minute's are slower
     lat = [100.0 if t < 60 else 300.0 for t in at]
-    rows = per_minute(at, lat, {"a": [(10.0, 5.0, 100.0), (70.0, 7.0, 120.0)], "b": [(20.0, 10.0, 50.0)]}, 120.0)
-    assert [r["rss_mb_total"] for r in rows] == [150.0, 120.0] and [r["n"] for r in rows] == [120, 120]
+    res = {"a": [(10.0, 5.0, 100.0), (70.0, 7.0, 120.0), (121.0, 9.0, 130.0)], "b": [(20.0, 10.0, 50.0)]}
+    rows = per_minute(at, lat, res, 120.0)
+    # the drain (after 120 s) counts in the last minute, its scores and its resource samples alike
+    assert [r["rss_mb_total"] for r in rows] == [150.0, 130.0] and [r["n"] for r in rows] == [120, 124]
     assert [r["latency_ms_p95"] for r in rows] == [100.0, 300.0]
-    assert rows[0]["cpu_pct"] == {"a": 5.0, "b": 10.0} and rows[1]["cpu_pct"] == {"a": 7.0} and rows[0]["cpu_pct_total"] == 15.0
+    assert rows[0]["cpu_pct"] == {"a": 5.0, "b": 10.0} and rows[1]["cpu_pct"] == {"a": 8.0} and rows[0]["cpu_pct_total"] == 15.0
