@@ -206,6 +206,7 @@ def main(args: argparse.Namespace) -> int:
     scans_in = sum(n for k, n in r.play.sent.items() if k.endswith("/lidar/scan"))
     per_stage = {n: {**{k: s.get(k, 0) for k in ("received", "processed", "dropped", "skipped", "rejected", "errors",
                                                  "published", "latency_ms_p95", "e2e_ms_p95")},
+                     "inputs": s.get("inputs", {}),  # per input: received, dropped (queue or seq gaps), skipped ...
                      "extra": s.get("extra", {})}  # the service's own counters (builds, voxels, resets ...)
                  for n, s in r.status.items()}
     procs = {}
