@@ -99,7 +99,7 @@ def test_the_buffered_store_equals_a_dictionary_over_random_updates_evictions_an
                    zip(st.ijk().tolist(), st.density_max, st.p_plants, st.class_id, st.hits, strict=True)}
             assert got == ref
     assert merged_states < 100  # the buffer was really in use most of the time
-    assert reused > 5
+    assert reused > 5 and st._merges > st.RELAYOUT_EVERY  # index-only merges and re-layouts both happened
 
 
 def test_the_voxels_of_a_few_ground_tiles_are_found_by_key_ranges_exactly():

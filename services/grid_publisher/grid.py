@@ -66,15 +66,15 @@ class VoxelStore:
     """The grid publisher's copy of the map: packed keys plus per-voxel attributes.
 
     Storage (so that applying an update costs O(update · log map), amortised, not O(map)): the
-    attribute arrays are indexed by *slot* and a voxel keeps its slot while it lives, so nothing
-    ever moves them but growth. A sorted key index finds the slots: a *main* run (``_mk`` keys,
+    attribute arrays are indexed by *slot*, and a voxel keeps its slot while it lives (but for a
+    re-layout, below). A sorted key index finds the slots: a *main* run (``_mk`` keys,
     ``_ms`` slots) plus a small sorted side buffer of new keys (``_bk``, ``_bi``). Evicted voxels of
     the main run stay in it as dead entries (``_alive`` False), and re-inserting such a key revives
     its slot; evicted buffer keys leave the buffer. When the buffer exceeds 1/8 of the main run, or
-    the dead entries 1/8 of all, the index alone is rebuilt from the live voxels (one sorted run)
-    and the dead slots go to a free list that new voxels take first. Rebuilding the attribute
-    arrays in key order instead cost 70–220 ms at 1.4 M voxels, twice per 100 updates: the pipeline's
-    latency tail.
+    the dead entries 1/8 of all, the index is rebuilt from the live voxels (one sorted run) and the
+    dead slots go to a free list that new voxels take first; only every ``RELAYOUT_EVERY``-th merge
+    also rebuilds the attribute arrays in key order (:meth:`compact`). Doing that at every merge
+    cost 55–220 ms at 1.4 M voxels twice per 100 updates: the pipeline's latency tail.
 
     Public arrays ``keys``, ``ijk_``, ``density_max``, ``p_plants``, ``class_id``, ``hits`` are the
     voxels in key order (gathered, after a merge). :meth:`col` gives the physical arrays (by slot,
@@ -106,6 +106,7 @@ class VoxelStore:
         self._bk = np.zeros(0, np.int64)   # side buffer: sorted new keys (all live) ...
         self._bi = np.zeros(0, np.int64)   # ... and their slots
         self._free = np.zeros(0, np.int64)  # slots no index entry refers to
+        self._merges = 0
 
     def __len__(self) -> int:
         return self._live
@@ -153,15 +154,35 @@ class VoxelStore:
             idx = idx[np.argsort(self._a["keys"][idx], kind="stable")]
         return idx[self._alive[idx]] if self._dead_entries() else idx
 
-    def compact(self) -> None:
-        """Merge the buffer into the main run and drop the dead entries (their slots become free)."""
+    #: every this many merges also lays the attributes out in key order again (see :meth:`compact`)
+    RELAYOUT_EVERY = 4
+
+    def compact(self, relayout: bool | None = None) -> None:
+        """Merge the buffer into the main run and drop the dead entries. Usually only the index is
+        rebuilt and the dead slots become free (25–28 ms at 1.4 M voxels); every
+        ``RELAYOUT_EVERY``-th merge (or ``relayout``) also gathers the attributes into key order
+        (55–90 ms), because the builder's column reads are faster on key-ordered slots: without
+        it, free-slot reuse scattered them and the builds took ~5–15 % more CPU."""
         if not len(self._bk) and not self._dead_entries():
             return
         order = self.key_order()
-        self._mk, self._ms = self._a["keys"][order], order
+        self._merges += 1
+        if relayout or (relayout is None and self._merges % self.RELAYOUT_EVERY == 0):
+            n = len(order)
+            new = self._alloc(n + max(n // 4, 1024))
+            for f, a in self._a.items():
+                new[f][:n] = a[order]
+            self._a = new
+            self._alive = np.zeros(len(new["keys"]), bool)
+            self._alive[:n] = True
+            self._n = self._live = n
+            self._mk, self._ms = new["keys"][:n].copy(), np.arange(n)
+            self._free = np.zeros(0, np.int64)
+        else:
+            self._mk, self._ms = self._a["keys"][order], order
+            self._free = np.flatnonzero(~self._alive[:self._n])
         self._bk = np.zeros(0, np.int64)
         self._bi = np.zeros(0, np.int64)
-        self._free = np.flatnonzero(~self._alive[:self._n])
 
     def _sorted(self, name: str) -> np.ndarray:
         self.compact()
