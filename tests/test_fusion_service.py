@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import zenoh
 from conftest import status_of, wait_for, wait_service
 
@@ -114,3 +115,26 @@ def test_rgb_indices_take_colour_from_the_rgb_camera(spawn, session):
     c = got[0]
     assert c.metric == "gli" and c.in_fov.sum() > 100
     np.testing.assert_allclose(c.index[c.in_fov], (240 - 60 - 30) / (240 + 60 + 30), atol=1e-5)
+
+
+@pytest.mark.parametrize("cube_buffer", [None, 4])
+def test_cubes_wait_for_scans_that_come_late(spawn, session, cube_buffer):
+    """The camera's path is faster than the odometry's, so a scan can arrive after many newer cubes:
+    its own cube is still held (by default up to 32 cubes); beyond ``cube_buffer`` the oldest go,
+    counted."""
+    opts = ["--opt", "cube_depth=64"] + (["--opt", f"cube_buffer={cube_buffer}"] if cube_buffer else [])
+    proc = spawn("run", "fusion", *opts)
+    wait_service(session, "fusion")
+    got, pub_cube, pub_scan = _collect(session)
+    for i in range(16):  # 1.5 s of cubes before the scan of the first one
+        pub_cube.put(encode(cube(i, 1_000_000_000 + i * 100_000_000)))
+    assert wait_for(lambda: (x := status_of(session, "fusion")) and x["extra"].get("cubes") == 16, 10), proc.log()
+    pub_scan.put(encode(scan(0, 1_000_000_000)))
+    assert wait_for(lambda: len(got) == 1, 10), proc.log()
+    st = wait_for(lambda: (x := status_of(session, "fusion")) and x["published"] == 1 and x, 5)
+    if cube_buffer is None:
+        assert got[0].in_fov.sum() > 100 and st["extra"].get("no_cube", 0) == 0, st["extra"]
+        assert st["extra"]["cubes_buffered"] == 16  # none older than the scan: all may still serve
+    else:
+        assert not got[0].in_fov.any() and st["extra"]["no_cube"] == 1, st["extra"]
+        assert st["extra"]["cubes_evicted_unused"] == 12 and st["extra"]["cubes_buffered"] == 4

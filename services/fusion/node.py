@@ -10,7 +10,9 @@ with a counted FrameError, never a crash.
 
 Options (``--opt key=value`` or ``[services.fusion]``): ``metric`` (ndvi; any of the 13),
 ``method`` (index | model), ``model`` (class-model TOML, default the shipped MUUFL fit),
-``tolerance_ms`` (60), ``hold_ms`` (100), ``cube_buffer`` (8), ``prior_density_kg_m2`` (max class
+``tolerance_ms`` (60), ``hold_ms`` (100), ``cube_buffer`` (32 cubes held at most, waiting for
+late scans), ``cube_keep`` (8: of those, the most that are older than the newest fused scan),
+``prior_density_kg_m2`` (max class
 density), ``zbuffer_cell_px`` (2), ``zbuffer_tol_m`` (0.3), ``zbuffer_tol_rel`` (0.05),
 ``index_width`` (0.2), ``blue_nm`` (surrogate blue band; default the shortest), ``threshold_alpha``
 (0.2), ``initial_threshold``, ``saturated_fraction`` (0.5), ``frame`` (lidar | world).
@@ -87,7 +89,14 @@ class Fusion(Service):
         self.outputs = {"cloud": Output("fusion_cloud", block=True)}
         self.tolerance_ns = int(float(o.get("tolerance_ms", 60)) * 1e6)
         self.hold_s = float(o.get("hold_ms", 100)) / 1e3
-        self.cubes: collections.deque[SpectralCube] = collections.deque(maxlen=int(o.get("cube_buffer", 8)))
+        # the camera's path is faster than the odometry's, so cubes wait here for their scans: a
+        # buffer of the last 8 cubes (0.8 s) lost the cubes of every scan the odometry delivered
+        # > 0.8 s late, 11–77 of the demo's 100 scans on a slow host. Now up to cube_buffer cubes are
+        # held, but no more than cube_keep of those older than the newest fused scan − tolerance
+        self.cube_cap = max(1, int(o.get("cube_buffer", 32)))
+        self.cube_keep = max(1, min(int(o.get("cube_keep", 8)), self.cube_cap))
+        self.cubes: collections.deque[SpectralCube] = collections.deque()
+        self._fused_stamp_ns: int | None = None  # stamp of the newest scan fused (scans come in order)
         self.rgb: RgbImage | None = None
         self.pending: collections.deque[tuple[float, DeskewedScan, int]] = collections.deque()  # (t_in, scan, origin_ns)
         self.max_pending = int(o.get("max_pending", 8))
@@ -120,6 +129,7 @@ class Fusion(Service):
             check_cube(frame, self.sat_frac)
             self.cubes.append(frame)
             self.stats["cubes"] += 1
+            self._prune_cubes()
             self._flush(force=False)
         elif input_name == "rgb":
             self.rgb = frame
@@ -147,6 +157,20 @@ class Fusion(Service):
             self.pending.popleft()
             self._fuse(scan, origin_ns)
 
+    def _prune_cubes(self) -> None:
+        """Beyond ``cube_keep`` cubes, drop the oldest that only a scan older than the newest fused
+        one could use; beyond ``cube_buffer``, the oldest whatever they are (counted:
+        ``cubes_evicted_unused``, the odometry lags the camera by more than the buffer holds). A
+        few old cubes stay for a scan out of order, and a clock that jumps back only fills the
+        buffer with the new cubes."""
+        if self._fused_stamp_ns is not None:
+            floor = self._fused_stamp_ns - self.tolerance_ns
+            while len(self.cubes) > self.cube_keep and self.cubes[0].stamp_ns < floor:
+                self.cubes.popleft()
+        while len(self.cubes) > self.cube_cap:
+            self.cubes.popleft()
+            self.stats["cubes_evicted_unused"] += 1
+
     def _nearest_cube(self, stamp_ns: int) -> SpectralCube | None:
         if not self.cubes:
             return None
@@ -169,6 +193,8 @@ class Fusion(Service):
     def _fuse(self, scan: DeskewedScan, origin_ns: int = 0) -> None:
         """Fuse and publish one scan; the cloud carries the scan's end-to-end origin time."""
         cube = self._nearest_cube(scan.stamp_ns)
+        self._fused_stamp_ns = scan.stamp_ns if self._fused_stamp_ns is None else max(self._fused_stamp_ns, scan.stamp_ns)
+        self._prune_cubes()
         try:
             cloud = self.build_cloud(scan, cube)
         except Exception as e:  # never lose the scan: publish it with no spectrum (prior density)
