@@ -195,6 +195,7 @@ def summary_lines(metrics: dict, pictures: dict) -> list[str]:
     lines.append(f"  latency {lat['stage']}: p50={lat['p50']} p95={lat['p95']} p99={lat['p99']} ms; "
                  f"dropped={metrics['dropped']}; restarts={sum(metrics['restarts'].values())}")
     lines.append(f"  segmentation Plants: IoU={seg.get('iou')} F1={seg.get('f1')} on {seg.get('points', 0)} points"
+                 + (f" of {seg['scans']} scans ({seg['scans_without_spectra']} without spectra)" if seg.get("scans") else "")
                  + (f" ({seg['reason']})" if seg.get("reason") else ""))
     lines.append(f"  odometry drift={odo.get('drift_pct')}% ATE={odo.get('ate_rmse_m')} m over {odo.get('distance_m')} m"
                  + (f" ({odo['reason']})" if odo.get("reason") else ""))

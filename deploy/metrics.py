@@ -85,6 +85,7 @@ class SegmentationScores:
         self.max_pair_m = max_pair_m
         self.tp = self.fp = self.fn = self.tn = 0
         self.scans = 0
+        self.without_spectra = 0  # clouds with no point in the camera's view (no cube paired, or none inside)
         self.pair_d: list[float] = []
 
     def add(self, cloud: DensityCloud, labels: PointLabels, scan: LidarScan) -> None:
@@ -99,13 +100,15 @@ class SegmentationScores:
         self.tn += int(np.count_nonzero(~pred & ~truth))
         if cloud.in_fov.any():
             self.pair_d.append(float(np.median(d[cloud.in_fov])))
+        else:
+            self.without_spectra += 1
         self.scans += 1
 
     def result(self) -> dict:
         if not self.scans:
             return {"iou": None, "f1": None, "scans": 0, "reason": "no fused cloud matched a labelled scan"}
         out = scores_from_counts(self.tp, self.fp, self.fn, self.tn)
-        out.update(scans=self.scans,
+        out.update(scans=self.scans, scans_without_spectra=self.without_spectra,
                    pair_distance_m_median=round(float(np.median(self.pair_d)), 4) if self.pair_d else None)
         return out
 
