@@ -18,7 +18,7 @@ from common.frames import DensityCloud
 from common.geometry import transform_points
 from common.sorted_keys import find_sorted
 from services.map_keeper.store import T_DELTA, T_EVICT, MapStore
-from services.map_keeper.voxels import VoxelDelta, VoxelMap, VoxelView, aggregate
+from services.map_keeper.voxels import VoxelDelta, VoxelMap, VoxelView, aggregate, pack_ijk
 
 MAX_COORD_M = 10_000.0
 
@@ -232,9 +232,8 @@ class MapKeeper:
             view = self.map.view_of(keys, slots)
         else:
             changed = np.unique(np.concatenate([b[0] for b in batches])) if batches else np.zeros(0, np.int64)
-            found, slots = self.map.find(changed)
-            keys = changed[found]
-            view = self.map.view_of(keys, slots[found])
+            view = self.map.lookup(changed, assume_unique=True)
+            keys = pack_ijk(view.ijk)  # the present ones among them, sorted
         if len(evicted):
             # minus those seen again: a key evicted and then re-inserted came in a later cloud, so
             # it is among the changed voxels present now (keys), no search of the whole map

@@ -383,10 +383,6 @@ class VoxelMap:
     def everything(self) -> VoxelView:
         return self._view(self.keys, self.slots)
 
-    def find(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(present, slot) of the sorted unique ``keys`` (no merge; slot −1 where absent)."""
-        return self._find(np.asarray(keys, np.int64))
-
     def removed_since(self, removals: int) -> np.ndarray | None:
         """Keys (sorted, unique) removed since :attr:`removals` was ``removals``; None when that is
         further back than the drops remembered."""
