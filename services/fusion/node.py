@@ -91,7 +91,7 @@ class Fusion(Service):
         self.hold_s = float(o.get("hold_ms", 100)) / 1e3
         # the camera's path is faster than the odometry's, so cubes wait here for their scans: a
         # buffer of the last 8 cubes (0.8 s) lost the cubes of every scan the odometry delivered
-        # > 0.8 s late, 11–77 of the demo's 100 scans on a slow host. Now up to cube_buffer cubes are
+        # > 0.8 s late, 11–83 of the demo's 100 scans on a slow host. Now up to cube_buffer cubes are
         # held, but no more than cube_keep of those older than the newest fused scan − tolerance
         self.cube_cap = max(1, int(o.get("cube_buffer", 32)))
         self.cube_keep = max(1, min(int(o.get("cube_keep", 8)), self.cube_cap))

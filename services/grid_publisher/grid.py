@@ -74,7 +74,8 @@ class VoxelStore:
     the dead entries 1/8 of all, the index is rebuilt from the live voxels (one sorted run) and the
     dead slots go to a free list that new voxels take first; only every ``RELAYOUT_EVERY``-th merge
     also rebuilds the attribute arrays in key order (:meth:`compact`). Doing that at every merge
-    cost 55–220 ms at 1.4 M voxels twice per 100 updates: the pipeline's latency tail.
+    cost 55–90 ms at 1.4 M voxels (more on a slow minute) twice per 100 updates: the pipeline's
+    latency tail.
 
     Public arrays ``keys``, ``ijk_``, ``density_max``, ``p_plants``, ``class_id``, ``hits`` are the
     voxels in key order (gathered, after a merge). :meth:`col` gives the physical arrays (by slot,
@@ -159,7 +160,7 @@ class VoxelStore:
 
     def compact(self, relayout: bool | None = None) -> None:
         """Merge the buffer into the main run and drop the dead entries. Usually only the index is
-        rebuilt and the dead slots become free (25–28 ms at 1.4 M voxels); every
+        rebuilt and the dead slots become free (25–38 ms at 1.4 M voxels); every
         ``RELAYOUT_EVERY``-th merge (or ``relayout``) also gathers the attributes into key order
         (55–90 ms), because the builder's column reads are faster on key-ordered slots: without
         it, free-slot reuse scattered them and the builds took ~5–15 % more CPU."""
