@@ -131,12 +131,29 @@ def test_bad_clouds_are_rejected_and_leave_the_map_untouched():
     assert k.counters.accepted == 1 and sum(k.counters.rejected.values()) == 6
 
 
+def test_a_map_within_its_reserve_never_copies_its_columns_and_counts_only_the_slots_it_used():
+    """Growing by doubling copied every column in one cloud's handler (177 ms at 0.5 -> 1 M slots):
+    below VoxelMap.RESERVE the columns must stay the same arrays, and map_bytes (nbytes) must count
+    the slots used, not the reserved address space."""
+    rng = np.random.default_rng(2)
+    m = VoxelMap(0.1, C)
+    cols = {k: id(a) for k, a in m._cols.items()}
+    assert m.nbytes < 1 << 20  # an empty map: no 200 MB for its reserve
+    for step in range(20):
+        pts = rng.uniform(-30, 30, (20_000, 3))
+        m.apply(aggregate(pts, np.ones(len(pts), np.float32), np.full(len(pts), 0.5, np.float32),
+                          np.full((len(pts), C), 1.0 / C, np.float32), np.ones(len(pts), bool), step, 0.1))
+    assert len(m) > 300_000 and m.capacity == VoxelMap.RESERVE
+    assert {k: id(a) for k, a in m._cols.items()} == cols
+    assert m.slots_used == len(m) and m.nbytes < (m.bytes_per_voxel + 8) * len(m)
+
+
 @pytest.mark.parametrize("buffer_min", [32, 600, 10**9])
 def test_the_key_index_with_its_side_buffer_matches_a_dictionary_of_voxels(buffer_min):
     """New voxels go to a side index merged into the main one now and then; inserts, lookups,
     removals, evictions and box queries must see one map whatever was merged when."""
     rng = np.random.default_rng(4)
-    m = VoxelMap(0.1, C)
+    m = VoxelMap(0.1, C, capacity=256)  # far below the reserve: the columns grow (and copy) as well
     m.BUFFER_MIN = buffer_min  # 32: merged at almost every cloud; 10**9: only when a read needs it
     model: dict[int, list] = {}  # key -> [hits, dmax]
     buffered_lookups = 0
@@ -181,9 +198,10 @@ def test_eviction_by_radius_keeps_memory_bounded_over_a_long_drive():
         k.ingest(cloud(pts, 20.0, seq=s))
         k.evict(np.array([x, 0.0]), s * 100_000_000)
         sizes.append(len(k.map))
-        caps.append(k.map.capacity)
+        caps.append(k.map.slots_used)
     assert max(sizes[150:]) < 1.3 * max(sizes[50:100])  # flat, not growing with distance
-    assert caps[-1] == caps[100], "storage grew although voxels were evicted"
+    # evicted voxels' slots are reused: the storage in use stays at the live map's size
+    assert caps[-1] < 1.3 * max(sizes[50:100]), "storage grew although voxels were evicted"
     ijk = unpack_keys(k.map.keys)
     centres = (ijk[:, :2] + 0.5) * 0.1
     assert np.hypot(centres[:, 0] - 299, centres[:, 1]).max() < 10.0 + 5.5  # last eviction ≤ 5 clouds ago

@@ -146,8 +146,17 @@ class VoxelMap:
     COLUMNS = {"hits": np.uint32, "dmax": np.float32, "dmean": np.float32, "logodds": np.float32,
                "last_seen": np.int64}
 
+    #: slots reserved up front. The columns are ``np.zeros`` (calloc: address space, no memory until
+    #: a slot is first written), so a reserve costs nothing until used and a map below it never
+    #: grows by copying: growing 0.5 → 1 M slots copied 60 MB onto fresh pages in one cloud's
+    #: handler, 177 ms here (380 ms for 1 → 2 M, ~1 s on a VM whose fresh pages fault on the host),
+    #: a latency spike of every pipeline run whose map was still growing. 4 M slots hold the
+    #: 60 m-radius map of the hour-long soak (1.5 M voxels) with room to spare.
+    RESERVE = 1 << 22
+
     def __init__(self, voxel_size_m: float = 0.1, n_classes: int = 7, logodds_clamp: float = 4.0,
-                 capacity: int = 1 << 14):
+                 capacity: int | None = None):
+        capacity = self.RESERVE if capacity is None else int(capacity)
         self.voxel_size_m = float(voxel_size_m)
         self.n_classes = int(n_classes)
         self.clamp = float(logodds_clamp)
@@ -210,6 +219,11 @@ class VoxelMap:
         return len(self._cols["hits"])
 
     @property
+    def slots_used(self) -> int:
+        """Highest slot count ever handed out (freed slots are reused first): the columns' touched part."""
+        return self._used
+
+    @property
     def bytes_per_voxel(self) -> int:
         """Bytes of one live voxel: its columns plus its index entry (key + slot)."""
         cols = sum(np.dtype(t).itemsize for t in self.COLUMNS.values()) + 4 * self.n_classes
@@ -217,9 +231,10 @@ class VoxelMap:
 
     @property
     def nbytes(self) -> int:
-        """Bytes held by the map's arrays (allocated capacity included)."""
-        return int(sum(a.nbytes for a in self._cols.values()) + self._mk.nbytes + self._ms.nbytes + self._bk.nbytes
-                   + self._bs.nbytes + self._free.nbytes)
+        """Bytes of the map's arrays in use: the columns up to the highest slot ever handed out (the
+        reserve beyond it is address space only, see :attr:`RESERVE`) plus the index arrays."""
+        cols = sum(a[: self._used].nbytes for a in self._cols.values())
+        return int(cols + self._mk.nbytes + self._ms.nbytes + self._bk.nbytes + self._bs.nbytes + self._free.nbytes)
 
     # slots ------------------------------------------------------------------------------------
     def _grow(self, need: int) -> None:
@@ -422,7 +437,7 @@ class VoxelMap:
     def from_state(cls, state: dict[str, np.ndarray], voxel_size_m: float, logodds_clamp: float = 4.0) -> VoxelMap:
         n_classes = state["class_score"].shape[1]
         n = len(state["keys"])
-        m = cls(voxel_size_m, n_classes, logodds_clamp, capacity=max(n, 1 << 14))
+        m = cls(voxel_size_m, n_classes, logodds_clamp, capacity=max(n, cls.RESERVE))
         m._mk = np.array(state["keys"], np.int64)
         m._ms = np.arange(n, dtype=np.int32)
         for k in m._cols:
