@@ -148,3 +148,27 @@ def test_prune_forgets_far_voxels_as_an_eviction_and_the_grid_stays_exact():
     np.testing.assert_array_equal(oa, ob)
     for k in la:
         np.testing.assert_array_equal(la[k], lb[k], err_msg=k)
+
+
+def test_below_its_reserve_the_store_keeps_its_arrays_through_inserts_and_re_layouts():
+    """Growth by doubling and re-layouts into new arrays both put the whole store onto fresh pages
+    in one update's handler (up to 0.4 s here): below VoxelStore.RESERVE the attribute arrays must
+    stay the same ones, a re-layout gathering in place, and hold what the dictionary holds."""
+    rng = np.random.default_rng(5)
+    st, ref = VoxelStore(), {}
+    ids, relayouts = None, 0
+    for seq in range(12):
+        ijk = rng.integers(-60, 60, (20_000, 3))
+        ev = ijk[:500] if seq % 2 else np.zeros((0, 3), np.int64)
+        up = _update(rng, ijk, seq, ev)
+        merges = st._merges
+        st.apply(up)  # the buffer outgrows 1/8 of the main run at every update: a merge each time
+        apply_to_model(ref, up, ijk, ev)
+        if ids is None:
+            ids = {f: id(a) for f, a in st._a.items()}
+        if st._merges != merges and st._merges % st.RELAYOUT_EVERY == 0:
+            relayouts += 1
+            assert np.all(np.diff(st.col("keys")[: len(st)]) > 0)  # slots in key order again
+        assert {f: id(a) for f, a in st._a.items()} == ids
+        assert _contents(st, st.key_order()) == ref
+    assert relayouts >= 2

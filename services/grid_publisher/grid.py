@@ -108,6 +108,7 @@ class VoxelStore:
         self._bi = np.zeros(0, np.int64)   # ... and their slots
         self._free = np.zeros(0, np.int64)  # slots no index entry refers to
         self._merges = 0
+        self._scratch = np.zeros(0, np.uint8)  # the re-layout's gather buffer, kept for the next one
 
     def __len__(self) -> int:
         return self._live
@@ -157,27 +158,37 @@ class VoxelStore:
 
     #: every this many merges also lays the attributes out in key order again (see :meth:`compact`)
     RELAYOUT_EVERY = 4
+    #: slots reserved by the first insert: ``np.zeros`` is address space until a slot is written, so
+    #: a map below it never grows by copying (as the map keeper's ``VoxelMap.RESERVE``)
+    RESERVE = 1 << 22
 
     def compact(self, relayout: bool | None = None) -> None:
         """Merge the buffer into the main run and drop the dead entries. Usually only the index is
         rebuilt and the dead slots become free (25–38 ms at 1.4 M voxels); every
-        ``RELAYOUT_EVERY``-th merge (or ``relayout``) also gathers the attributes into key order
-        (55–90 ms), because the builder's column reads are faster on key-ordered slots: without
-        it, free-slot reuse scattered them and the builds took ~5–15 % more CPU."""
+        ``RELAYOUT_EVERY``-th merge (or ``relayout``) also gathers the attributes into key order,
+        because the builder's column reads are faster on key-ordered slots: without it, free-slot
+        reuse scattered them and the builds took ~5–15 % more CPU. The gather goes in place through
+        one kept scratch buffer (1.5 M voxels: 50–55 ms once the buffer is warm; into new arrays
+        99–206 ms, most of it first touches of their fresh pages)."""
         if not len(self._bk) and not self._dead_entries():
             return
         order = self.key_order()
         self._merges += 1
         if relayout or (relayout is None and self._merges % self.RELAYOUT_EVERY == 0):
+            # in place, one column at a time through one scratch buffer: new arrays would be fresh
+            # memory every time, whose first touch costs more than the gather (page faults)
             n = len(order)
-            new = self._alloc(n + max(n // 4, 1024))
+            row_bytes = {f: a[:1].nbytes for f, a in self._a.items()}
+            if self._scratch.nbytes < max(row_bytes.values()) * n:  # sized for the whole capacity: once
+                self._scratch = np.empty(max(row_bytes.values()) * len(self._alive), np.uint8)
             for f, a in self._a.items():
-                new[f][:n] = a[order]
-            self._a = new
-            self._alive = np.zeros(len(new["keys"]), bool)
+                tmp = self._scratch[: row_bytes[f] * n].view(a.dtype).reshape((n,) + a.shape[1:])
+                np.take(a, order, axis=0, out=tmp, mode="clip")  # "raise" would buffer out: one more copy
+                a[:n] = tmp
             self._alive[:n] = True
+            self._alive[n:self._n] = False  # beyond _n nothing was ever written (the reserve stays untouched)
             self._n = self._live = n
-            self._mk, self._ms = new["keys"][:n].copy(), np.arange(n)
+            self._mk, self._ms = self._a["keys"][:n].copy(), np.arange(n)
             self._free = np.zeros(0, np.int64)
         else:
             self._mk, self._ms = self._a["keys"][order], order
@@ -208,7 +219,7 @@ class VoxelStore:
         rest = k - take
         if rest:
             if self._n + rest > len(self._alive):
-                cap = max(2 * len(self._alive), self._n + rest, 1024)
+                cap = max(2 * len(self._alive), self._n + rest, self.RESERVE)
                 new = self._alloc(cap)
                 for f, a in self._a.items():
                     new[f][:self._n] = a[:self._n]
