@@ -60,7 +60,7 @@ def test_map_updates_queued_together_give_one_grid_with_the_newest_origin_and_a_
 
 
 def test_the_rate_limit_holds_a_grid_back_for_the_timer_and_a_pose_only_change_waits_for_it():
-    svc, r, pub = _runner(max_hz=10.0)
+    svc, r, pub = _runner(max_hz=10.0, pose_wait_s=0.1)
     ground, _, _ = sloped_ground(-4, 4, -4, 4)
     r.inbox.push("odom_pose", encode(_pose(0.0, 0)), 1)
     r.inbox.push("map_update", encode(update(ground, 0.0, seq=0)), 100)
@@ -84,7 +84,7 @@ def test_the_rate_limit_holds_a_grid_back_for_the_timer_and_a_pose_only_change_w
     r.inbox.push("odom_pose", encode(_pose(0.5, 1)), 2)
     _drain(r)
     svc.on_tick()
-    assert len(pub.sent) == 4  # a map update came < 1/max_hz ago: it would carry the new pose
+    assert len(pub.sent) == 4  # a map update came < pose_wait_s ago: it would carry the new pose
     time.sleep(0.12)
     svc.on_tick()
     assert len(pub.sent) == 5

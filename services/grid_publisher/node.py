@@ -6,10 +6,14 @@ Inputs: ``map_update`` (lossless FIFO; each MapUpdate is applied to the local vo
 ``T_world_lidar``). Publishing is event-driven: once a MapUpdate is applied and no other one is
 waiting in the input queue, the grid is built (incrementally, ``grid.py``) and published at once,
 so every map update queued meanwhile is coalesced into that one build; at most ``max_hz`` grids a
-second on average (default 10; a burst of two is allowed, for jitter). A map update the rate limit
-held back, and a pose-only change (the robot moved, no map update for 1/max_hz), are published by
-the timer (``tick_hz``, default 5·max_hz); an unchanged grid is republished once per
-``idle_republish_s``. A grid's ``stamp_ns`` and latency origin are those of the newest map update
+second on average (default 12; a burst of two is allowed, for jitter). A map update the rate limit
+held back, and a pose-only change (the robot moved, no map update for ``pose_wait_s``, default
+0.1 s), are published by the timer (``tick_hz``, default 50); an unchanged grid is republished once
+per ``idle_republish_s``.
+
+The default rate limit sits above the 10 Hz LiDAR on purpose: at exactly the input's rate, one
+burst (two updates after a stall) left the bucket empty for good, and from then on every update
+that came a little early was held back for the timer (277 of 571 builds in a 60 s 10 Hz bench). A grid's ``stamp_ns`` and latency origin are those of the newest map update
 in it (its content), not of the newer pose it may be centred on (``robot_xy_yaw``).
 
 Queryable ``tta/<robot>/grid?x0=…;y0=…;x1=…;y1=…;layers=a,b;compress=zstd`` answers any window in
@@ -19,7 +23,7 @@ frame on the same cell lattice; cells outside the latest grid get the layer's fi
 is the zstd-compressed msgpack frame (it starts with the zstd magic ``28 b5 2f fd``; msgpack frames
 never do) — :func:`decode_grid_reply` handles both.
 
-Options (``--opt`` or ``[services.grid_publisher]``): ``max_hz`` (10), ``tick_hz``, ``size_m`` (40), ``resolution_m``
+Options (``--opt`` or ``[services.grid_publisher]``): ``max_hz`` (12), ``pose_wait_s`` (0.1), ``tick_hz``, ``size_m`` (40), ``resolution_m``
 (0.1), ``unknown_kg_m2`` (default the robot mass), ``robot_height_m`` (default the profile height),
 ``tile_m`` (5), ``ground_tol_m``, ``min_hits``, ``max_window_cells`` (4 000 000), ``idle_republish_s``,
 ``keep_radius_m`` (65: the local map copy is pruned to it around the robot every ``prune_every_s`` = 5 s
@@ -80,10 +84,12 @@ class GridPublisher(Service):
         super().__init__(cfg, options)
         o = self.options
         prof = cfg.robot_profile
-        self.max_hz = float(o.get("max_hz", 10.0))
+        self.max_hz = float(o.get("max_hz", 12.0))
         if not self.max_hz > 0:
             raise ValueError(f"grid_publisher max_hz={self.max_hz}: expected a rate > 0 (grids per second)")
-        self.tick_hz = float(o.get("tick_hz", 5.0 * self.max_hz))
+        # a pose-only change waits this long for a map update (which would carry the new pose)
+        self.pose_wait_s = float(o.get("pose_wait_s", 0.1))
+        self.tick_hz = float(o.get("tick_hz", 50.0))
         self.unknown = float(o.get("unknown_kg_m2", prof.mass_kg))
         self.max_window_cells = int(o.get("max_window_cells", 4_000_000))
         self.idle_republish_s = float(o.get("idle_republish_s", 1.0))
@@ -236,7 +242,7 @@ class GridPublisher(Service):
         if self.latest is None or self.map_pending or self.changed:
             # held back by the rate limit, or a pose-only change with no map update coming
             pose_only = not self.map_pending and self.latest is not None
-            if pose_only and now - self.last_map_s < 1.0 / self.max_hz:
+            if pose_only and now - self.last_map_s < self.pose_wait_s:
                 return  # a map update is probably on its way: it will carry the new pose
             if self._may_publish(now):
                 self._build_and_publish()
@@ -282,7 +288,7 @@ class GridPublisher(Service):
     def status_extra(self) -> dict:
         return {"voxels": len(self.builder.store), "pruned": self.pruned, "builds": self.builds, "build_ms_last": round(self.build_ms_last, 2),
                 "cells_recomputed_last": self.builder.cells_recomputed, "map_updates_coalesced": self.coalesced,
-                "builds_deferred": self.deferred, "max_hz": self.max_hz,
+                "builds_deferred": self.deferred, "max_hz": self.max_hz, "pose_wait_s": self.pose_wait_s,
                 "grid_seq": self.seq - 1, "queries": self.queries, "ground_fits": self.builder.ground.fits,
                 "layers": list(LAYERS)}
 
