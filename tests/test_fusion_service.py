@@ -1,6 +1,8 @@
 """`tta run fusion` as a real process over a real router: scan + cube in, DensityCloud out."""
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 import zenoh
@@ -138,3 +140,38 @@ def test_cubes_wait_for_scans_that_come_late(spawn, session, cube_buffer):
     else:
         assert not got[0].in_fov.any() and st["extra"]["no_cube"] == 1, st["extra"]
         assert st["extra"]["cubes_evicted_unused"] == 12 and st["extra"]["cubes_buffered"] == 4
+
+
+def test_at_a_cold_start_scans_wait_for_the_cameras_first_cube_not_just_hold_ms(spawn, session):
+    """The odometry comes up before the camera: scans that arrive before the camera's first frame wait
+    for it up to first_cube_wait_ms (default 3 s), far beyond hold_ms, and are then fused with their
+    cubes, none published without spectra."""
+    proc = spawn("run", "fusion")  # hold_ms 100, first_cube_wait_ms 3000
+    wait_service(session, "fusion")
+    got, pub_cube, pub_scan = _collect(session)
+    for i in range(5):
+        pub_scan.put(encode(scan(i, 1_000_000_000 + i * 100_000_000)))
+    assert wait_for(lambda: (x := status_of(session, "fusion")) and x["extra"].get("pending") == 5, 5), proc.log()
+    time.sleep(0.5)  # 5 × hold_ms
+    assert len(got) == 0, "scans went out before the camera's first cube"
+    for i in range(5):
+        pub_cube.put(encode(cube(i, 1_000_000_000 + i * 100_000_000)))
+    assert wait_for(lambda: len(got) == 5, 10), proc.log()
+    assert all(c.in_fov.sum() > 100 for c in got), [(c.scan_seq, int(c.in_fov.sum())) for c in got]
+    st = status_of(session, "fusion")["extra"]
+    assert st.get("no_cube", 0) == 0 and st.get("startup_wait_expired", 0) == 0, st
+
+
+def test_without_a_camera_scans_go_out_after_the_first_wait_and_then_after_hold_ms(spawn, session):
+    proc = spawn("run", "fusion", "--opt", "first_cube_wait_ms=300", "--opt", "hold_ms=20")
+    wait_service(session, "fusion")
+    got, _, pub_scan = _collect(session)
+    for i in range(3):
+        pub_scan.put(encode(scan(i, 1_000_000_000 + i * 100_000_000)))
+    assert wait_for(lambda: len(got) == 3, 10), proc.log()
+    pub_scan.put(encode(scan(3, 1_300_000_000)))
+    assert wait_for(lambda: len(got) == 4, 10), proc.log()
+    assert not any(c.in_fov.any() for c in got)
+    st = wait_for(lambda: (x := status_of(session, "fusion")) and x["published"] == 4 and x["extra"], 5)
+    assert st["no_cube"] == 4 and st["startup_wait_expired"] == 1, st
+    assert "no_camera_yet" in proc.log()

@@ -5,12 +5,16 @@ the cube's K / T_cam_lidar, z-buffered and bilinearly sampled; the metric, p(c|s
 mass density (Eq. 4) go out as one DensityCloud with every point of the scan (``in_fov`` False and
 the prior density where there is no spectrum). A scan that arrives before a cube of its time is held
 up to ``hold_ms``; a scan with no cube within ``tolerance_ms`` is counted (``no_cube``) and still
-published, all points flagged. Bad cubes (missing calibration, all zero, saturated) are rejected
+published, all points flagged. Until the camera's first cube (or first frame of any kind) arrives,
+scans are held up to ``first_cube_wait_ms`` instead (at most ``startup_pending`` of them): at a cold
+start the camera's path comes up later than the odometry's, and with ``hold_ms`` alone the first
+0.8 s of scans went out without spectra (8 of the 10 scans of a cold 1 s demo). If that wait runs
+out, the camera counts as lost and ``hold_ms`` applies from then on (``startup_wait_expired``). Bad cubes (missing calibration, all zero, saturated) are rejected
 with a counted FrameError, never a crash.
 
 Options (``--opt key=value`` or ``[services.fusion]``): ``metric`` (ndvi; any of the 13),
 ``method`` (index | model), ``model`` (class-model TOML, default the shipped MUUFL fit),
-``tolerance_ms`` (60), ``hold_ms`` (100), ``cube_buffer`` (32 cubes held at most, waiting for
+``tolerance_ms`` (60), ``hold_ms`` (100), ``first_cube_wait_ms`` (3000), ``startup_pending`` (64), ``cube_buffer`` (32 cubes held at most, waiting for
 late scans), ``cube_keep`` (8: of those, the most that are older than the newest fused scan),
 ``prior_density_kg_m2`` (max class
 density), ``zbuffer_cell_px`` (2), ``zbuffer_tol_m`` (0.3), ``zbuffer_tol_rel`` (0.05),
@@ -100,6 +104,10 @@ class Fusion(Service):
         self.rgb: RgbImage | None = None
         self.pending: collections.deque[tuple[float, DeskewedScan, int]] = collections.deque()  # (t_in, scan, origin_ns)
         self.max_pending = int(o.get("max_pending", 8))
+        # before the camera's first frame: the longer wait of a cold start (module docstring)
+        self.first_wait_s = float(o.get("first_cube_wait_ms", 3000)) / 1e3
+        self.startup_pending = max(self.max_pending, int(o.get("startup_pending", 64)))
+        self.starting = True  # no camera frame yet, and the first wait has not run out
         self.prior = o.get("prior_density_kg_m2")
         self.prior = None if self.prior is None else float(self.prior)
         self.cell_px = int(o.get("zbuffer_cell_px", 2))
@@ -126,6 +134,10 @@ class Fusion(Service):
     # --- inputs -------------------------------------------------------------------------------
     def on_frame(self, input_name: str, frame) -> None:
         if input_name == "cube":
+            if self.starting:  # the camera is up (a frame it cannot use says so too): from now on each
+                self.starting = False  # scan held meanwhile has hold_ms for its cube, as a new one has
+                now = time.monotonic()
+                self.pending = collections.deque((now, sc, o) for _, sc, o in self.pending)
             check_cube(frame, self.sat_frac)
             self.cubes.append(frame)
             self.stats["cubes"] += 1
@@ -150,10 +162,15 @@ class Fusion(Service):
         while self.pending:
             t_in, scan, origin_ns = self.pending[0]
             newest = self.cubes[-1].stamp_ns if self.cubes else -1
-            ready = (force or newest >= scan.stamp_ns or now - t_in >= self.hold_s
-                     or len(self.pending) > self.max_pending)
+            hold, cap = (self.first_wait_s, self.startup_pending) if self.starting else (self.hold_s, self.max_pending)
+            ready = force or newest >= scan.stamp_ns or now - t_in >= hold or len(self.pending) > cap
             if not ready:
                 return
+            if self.starting and not force:  # the first wait ran out (or overflowed): no camera, the normal hold from now on
+                self.starting = False
+                self.stats["startup_wait_expired"] += 1
+                self.log.warning("no_camera_yet service=fusion waited_s=%.1f scans_held=%d (fused without "
+                                 "spectra until a cube arrives)", now - t_in, len(self.pending))
             self.pending.popleft()
             self._fuse(scan, origin_ns)
 
