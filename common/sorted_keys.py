@@ -32,3 +32,15 @@ def find_sorted(keys: np.ndarray, queries: np.ndarray) -> tuple[np.ndarray, np.n
         return np.zeros(len(queries), bool), np.zeros(len(queries), np.int64)
     pos = np.minimum(np.searchsorted(keys, queries), len(keys) - 1)
     return keys[pos] == queries, pos
+
+
+def range_bounds(keys: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(start, stop) positions in the sorted int ``keys`` of the inclusive key ranges [lo[q], hi[q]],
+    sorted and disjoint (lo[q] <= hi[q] < lo[q + 1]): ``keys[start[q]:stop[q]]`` are the keys in
+    range q. One ``searchsorted`` over the interleaved bounds (lo[0], hi[0] + 1, lo[1], ...), which
+    are sorted, instead of one per side: numpy's binary search starts each query where the previous
+    one ended when the queries increase."""
+    q = np.empty(2 * len(lo), np.int64)
+    q[0::2], q[1::2] = lo, np.asarray(hi, np.int64) + 1
+    pos = np.searchsorted(keys, q, "left")
+    return pos[0::2], pos[1::2]

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.sorted_keys import concat_ranges, find_sorted, merge_positions
+from common.sorted_keys import concat_ranges, find_sorted, merge_positions, range_bounds
 
 
 def test_find_sorted_concat_ranges_and_merge_positions_match_plain_python():
@@ -23,3 +23,15 @@ def test_find_sorted_concat_ranges_and_merge_positions_match_plain_python():
         merged = np.empty(len(keys) + len(side), np.int64)
         merged[dest], merged[from_main] = side, keys
         assert merged.tolist() == sorted(keys.tolist() + side.tolist())
+
+
+def test_range_bounds_give_the_keys_of_each_inclusive_range():
+    rng = np.random.default_rng(3)
+    for trial in range(300):
+        keys = np.unique(rng.integers(-50, 50, int(rng.integers(0, 40)))).astype(np.int64)
+        # sorted disjoint inclusive ranges, some a single key, some empty of keys
+        edges = np.unique(rng.integers(-60, 60, 2 * int(rng.integers(0, 8))))
+        lo, hi = edges[0::2], edges[1::2] if len(edges) % 2 == 0 else np.r_[edges[1::2], edges[-1]]
+        start, stop = range_bounds(keys, lo, hi)
+        assert [keys[a:b].tolist() for a, b in zip(start, stop, strict=True)] == \
+            [[k for k in keys.tolist() if a <= k <= b] for a, b in zip(lo.tolist(), hi.tolist(), strict=True)], trial

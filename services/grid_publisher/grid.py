@@ -40,7 +40,7 @@ import numpy as np
 
 from common.codec import FrameError
 from common.frames import MapUpdate
-from common.sorted_keys import concat_ranges, find_sorted, merge_positions
+from common.sorted_keys import concat_ranges, find_sorted, merge_positions, range_bounds
 from services.grid_publisher.ground import GroundModel, GroundSettings
 
 _OFF = 1 << 20
@@ -146,7 +146,7 @@ class VoxelStore:
         """Slots of the live voxels with lo[q] ≤ key ≤ hi[q] for the disjoint sorted ranges q, in key order."""
         parts = []
         for keys, slots in ((self._mk, self._ms), (self._bk, self._bi)):
-            idx = concat_ranges(np.searchsorted(keys, lo, "left"), np.searchsorted(keys, hi, "right"))
+            idx = concat_ranges(*range_bounds(keys, lo, hi))
             if len(idx):
                 parts.append(slots[idx])
         if not parts:
