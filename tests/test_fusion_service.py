@@ -175,3 +175,24 @@ def test_without_a_camera_scans_go_out_after_the_first_wait_and_then_after_hold_
     st = wait_for(lambda: (x := status_of(session, "fusion")) and x["published"] == 4 and x["extra"], 5)
     assert st["no_cube"] == 4 and st["startup_wait_expired"] == 1, st
     assert "no_camera_yet" in proc.log()
+
+
+def test_a_scan_half_a_camera_period_after_the_newest_cube_is_fused_at_once(spawn, session):
+    """With a camera slower than the LiDAR (10 Hz cubes, 20 Hz scans) every other scan lies between
+    two cubes: when the next cube (one camera period after the newest) cannot be closer, the scan is
+    fused at once instead of waiting hold_ms; when it can, the scan waits for it."""
+    proc = spawn("run", "fusion", "--opt", "hold_ms=5000")
+    wait_service(session, "fusion")
+    got, pub_cube, pub_scan = _collect(session)
+    for i in range(3):  # a 10 Hz camera
+        pub_cube.put(encode(cube(i, 1_000_000_000 + i * 100_000_000)))
+    assert wait_for(lambda: (x := status_of(session, "fusion")) and x["extra"].get("cubes") == 3, 10), proc.log()
+    pub_scan.put(encode(scan(0, 1_250_000_000)))  # 50 ms after the newest: the next one, at 1.3 s, is no closer
+    assert wait_for(lambda: len(got) == 1, 3), "held although no closer cube can come"
+    assert got[0].in_fov.sum() > 100
+    pub_scan.put(encode(scan(1, 1_270_000_000)))  # 70 ms after: the cube at 1.3 s will be closer
+    time.sleep(0.3)
+    assert len(got) == 1
+    pub_cube.put(encode(cube(3, 1_300_000_000)))
+    assert wait_for(lambda: len(got) == 2, 5), proc.log()
+    assert got[1].in_fov.sum() > 100

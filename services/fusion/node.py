@@ -5,7 +5,10 @@ the cube's K / T_cam_lidar, z-buffered and bilinearly sampled; the metric, p(c|s
 mass density (Eq. 4) go out as one DensityCloud with every point of the scan (``in_fov`` False and
 the prior density where there is no spectrum). A scan that arrives before a cube of its time is held
 up to ``hold_ms``; a scan with no cube within ``tolerance_ms`` is counted (``no_cube``) and still
-published, all points flagged. Until the camera's first cube (or first frame of any kind) arrives,
+published, all points flagged. A scan after the newest cube is fused at once when the camera's next
+cube cannot be closer (the scan is within half the camera's recent period of the newest cube and
+within tolerance): a 10 Hz camera with a 20 Hz LiDAR would otherwise hold every other scan for one
+camera period. Until the camera's first cube (or first frame of any kind) arrives,
 scans are held up to ``first_cube_wait_ms`` instead (at most ``startup_pending`` of them): at a cold
 start the camera's path comes up later than the odometry's, and with ``hold_ms`` alone the first
 0.8 s of scans went out without spectra (8 of the 10 scans of a cold 1 s demo). If that wait runs
@@ -163,7 +166,8 @@ class Fusion(Service):
             t_in, scan, origin_ns = self.pending[0]
             newest = self.cubes[-1].stamp_ns if self.cubes else -1
             hold, cap = (self.first_wait_s, self.startup_pending) if self.starting else (self.hold_s, self.max_pending)
-            ready = force or newest >= scan.stamp_ns or now - t_in >= hold or len(self.pending) > cap
+            ready = (force or newest >= scan.stamp_ns or now - t_in >= hold or len(self.pending) > cap
+                     or self._no_closer_cube_coming(scan.stamp_ns, newest))
             if not ready:
                 return
             if self.starting and not force:  # the first wait ran out (or overflowed): no camera, the normal hold from now on
@@ -173,6 +177,18 @@ class Fusion(Service):
                                  "spectra until a cube arrives)", now - t_in, len(self.pending))
             self.pending.popleft()
             self._fuse(scan, origin_ns)
+
+    def _no_closer_cube_coming(self, stamp_ns: int, newest_ns: int) -> bool:
+        """True when the newest cube is within tolerance of a scan after it and the camera's next one
+        cannot be closer: it comes at least one camera period (the shortest recent stamp interval)
+        after the newest, so if the scan is at most half that period after the newest, waiting for
+        it gains nothing. A camera slower than the LiDAR (10 Hz cubes, 20 Hz scans) would otherwise
+        hold every other scan until the next cube, ~one camera period."""
+        if len(self.cubes) < 3 or newest_ns < 0 or stamp_ns - newest_ns > self.tolerance_ns:
+            return False
+        recent = [self.cubes[i].stamp_ns for i in range(max(0, len(self.cubes) - 5), len(self.cubes))]
+        gaps = [b - a for a, b in zip(recent, recent[1:], strict=False) if b > a]
+        return bool(gaps) and 2 * (stamp_ns - newest_ns) <= min(gaps)
 
     def _prune_cubes(self) -> None:
         """Beyond ``cube_keep`` cubes, drop the oldest that only a scan older than the newest fused
