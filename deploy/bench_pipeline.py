@@ -42,6 +42,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--scenario-seconds", type=float, default=10.0, help="length of the looped recording")
     p.add_argument("--recording", default=None, help="loop this recording instead of a generated scenario")
+    p.add_argument("--camera-rate", type=float, default=None, metavar="HZ",
+                   help="camera frame rate of the generated scenario (default: the LiDAR rate, a frame per "
+                        "sweep); must divide --rate, e.g. --rate 20 --camera-rate 10")
     p.add_argument("--cache", default="out/recordings")
     p.add_argument("--out", default="out/bench_pipeline", help="logs of the services go to OUT/logs")
     p.add_argument("--services", default=None, help="comma-separated subset (default: the whole pipeline)")
@@ -185,7 +188,8 @@ def main(args: argparse.Namespace) -> int:
 
     seconds = args.soak or args.seconds
     recording = Path(args.recording) if args.recording else scenario_recording(
-        args.scenario, args.seed, args.scenario_seconds, args.cache, lidar_rate_hz=args.rate)
+        args.scenario, args.seed, args.scenario_seconds, args.cache, lidar_rate_hz=args.rate,
+        camera_rate_hz=args.camera_rate)
     feeder = LoopFeeder(recording, seconds, pass_gap_s=args.pass_gap)
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -219,7 +223,7 @@ def main(args: argparse.Namespace) -> int:
                        "rss_mb_max": max(rss) if rss else None, "samples": samples if args.soak else samples[::5]}
     lat = r.latency_by_stamp_ms.get(last, [])
     result = {
-        "service_options": options, "rate_hz": args.rate, "seconds": seconds, "recording": str(recording), "passes": r.play.passes,
+        "service_options": options, "rate_hz": args.rate, "camera_rate_hz": args.camera_rate or args.rate, "seconds": seconds, "recording": str(recording), "passes": r.play.passes,
         "services": r.services, "missing": r.missing,
         "scans_in": scans_in, "scores_out": r.counts.get("paths_scores", 0),
         "last_stage": last, "last_stage_out": r.counts.get(last, 0) if last else 0,

@@ -31,6 +31,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--speed", type=float, default=1.5, help="robot speed along the track, m/s (default 1.5)")
     p.add_argument("--lidar-rate", type=float, default=10.0, help="LiDAR sweep rate, Hz (10 or 20; default 10)")
     p.add_argument("--lidar-columns", type=int, default=None, help="azimuth columns per sweep (default 20000/rate)")
+    p.add_argument("--camera-rate", type=float, default=None,
+                   help="camera frame rate, Hz (default: one frame per LiDAR sweep); must divide --lidar-rate")
     p.add_argument("--no-camera", action="store_true", help="LiDAR and truth only")
     p.add_argument("--camera-profile", default=None, help="camera profile TOML (default: common.camera.default_profile)")
     p.add_argument("--camera-hfov-deg", type=float, default=None, help="override the camera's horizontal FOV, degrees (< 180)")
@@ -49,7 +51,7 @@ def main(args: argparse.Namespace) -> int:
     params = SimParams.checked(scenario=args.scenario, seconds=args.seconds, seed=args.seed, speed_m_s=args.speed,
                                robot=cfg.robot, robot_height_m=cfg.robot_profile.height_m,
                                lidar_rate_hz=args.lidar_rate, lidar_columns=args.lidar_columns,
-                               camera=not args.no_camera, camera_profile=args.camera_profile,
+                               camera=not args.no_camera, camera_rate_hz=args.camera_rate, camera_profile=args.camera_profile,
                                camera_hfov_deg=args.camera_hfov_deg, truth_resolution_m=args.truth_resolution)
     if args.out and not str(args.out).endswith(".mcap"):
         raise ValueError(f"sim: --out {args.out!r} must end in .mcap")

@@ -314,6 +314,7 @@ def test_recording_holds_scans_truth_and_camera_and_is_byte_identical_for_a_seed
     (["--seconds", "500"], "track is"),
     (["--seconds", "0"], "seconds"),
     (["--lidar-rate", "50"], "lidar_rate_hz"),
+    (["--lidar-rate", "20", "--camera-rate", "8"], "camera_rate_hz"),
     (["--out", "x.bag"], "must end in .mcap"),
     (["--out", "/etc/hostname/x.mcap"], "cannot write"),
 ])
@@ -351,3 +352,16 @@ def test_missing_spectra_exit_2_with_a_clear_message(tmp_path):
 
 if __name__ == "__main__":
     sys.exit(pytest.main([__file__, "-q"]))
+
+
+def test_a_camera_slower_than_the_lidar_fires_with_every_kth_sweep(tmp_path):
+    """A CMS-V at 10 Hz beside an XT-32 at 20 Hz: camera frames with every second sweep, same stamps."""
+    out = tmp_path / "a.mcap"
+    assert _sim(["--seconds", "0.2", "--truth-resolution", "0.5", "--lidar-columns", "300", "--lidar-rate", "20",
+                 "--camera-rate", "10", "--out", str(out)], tmp_path) == 0
+    stamps: dict[str, list[int]] = {}
+    for m in read_recording(out):
+        if m.key in (K.topic("lidar_scan"), K.topic("camera_raw"), K.topic("camera_rgb")):
+            stamps.setdefault(m.key, []).append(decode(m.data).stamp_ns)
+    scans = stamps[K.topic("lidar_scan")]
+    assert len(scans) == 4 and stamps[K.topic("camera_raw")] == scans[0::2] == stamps[K.topic("camera_rgb")]

@@ -47,6 +47,9 @@ class SimParams(BaseModel):
     lidar_rate_hz: float = Field(default=10.0, gt=0, le=20)
     lidar_columns: int | None = Field(default=None, ge=1, le=20000)  # default: 20 000 / rate (0.18° at 10 Hz)
     camera: bool = True
+    #: camera frames per second (None: one per LiDAR sweep, same stamp); must divide the LiDAR rate:
+    #: the camera fires with every k-th sweep (a CMS-V at 10 Hz beside an XT-32 at 20 Hz: k = 2)
+    camera_rate_hz: float | None = Field(default=None, gt=0, le=20)
     camera_profile: str | None = None
     camera_hfov_deg: float | None = Field(default=None, gt=0, lt=180)
     truth_resolution_m: float = Field(default=0.1, gt=0, le=2.0)
@@ -57,6 +60,19 @@ class SimParams(BaseModel):
     @classmethod
     def _robot(cls, v: str) -> str:
         return check_robot(v)
+
+    @field_validator("camera_rate_hz")
+    @classmethod
+    def _camera_rate(cls, v: float | None, info) -> float | None:
+        lidar = info.data.get("lidar_rate_hz", 10.0)
+        if v is not None and (v > lidar or abs(lidar / v - round(lidar / v)) > 1e-6):
+            raise ValueError(f"must divide the LiDAR rate {lidar:g} Hz (one camera frame every k-th sweep)")
+        return v
+
+    @property
+    def camera_every(self) -> int:
+        """The camera fires with every ``camera_every``-th LiDAR sweep."""
+        return 1 if self.camera_rate_hz is None else int(round(self.lidar_rate_hz / self.camera_rate_hz))
 
     @property
     def columns(self) -> int:
@@ -176,7 +192,7 @@ class ParkScenario:
         d["sensors"] = {"lidar": {**self.model.describe(), "T_robot_lidar": self.T_robot_lidar.tolist(), "topic": "lidar_scan"}}
         if self.camera_profile is not None:
             d["sensors"]["camera"] = {"profile": self.camera_profile.model_dump(mode="json"),
-                                      "rate_hz": p.lidar_rate_hz, "topics": ["camera_raw", "camera_rgb"],
+                                      "rate_hz": p.lidar_rate_hz / p.camera_every, "topics": ["camera_raw", "camera_rgb"],
                                       "pose": "rendered from the LiDAR pose at the sweep start"}
         d["run"] = {"scenario": p.scenario, "seed": p.seed, "seconds": p.seconds, "speed_m_s": p.speed_m_s,
                     "scans": self.n_scans, "start_ns": p.start_ns, "robot": p.robot,
@@ -219,7 +235,7 @@ class ParkScenario:
             yield keys.topic("truth_labels"), PointLabels(robot=p.robot, seq=k, stamp_ns=stamp, frame_id="lidar",
                                                           labels=point_labels(self.scene, sweep.object_id),
                                                           class_names=list(CLASS_NAMES), scan_seq=k)
-            if self.render_camera is not None:
+            if self.render_camera is not None and k % p.camera_every == 0:
                 for name, frame in self.render_camera(self.scene, T_cols[0], self.camera_profile,
                                                       np.random.default_rng([p.seed, 202, k]), p.robot, k, stamp):
                     yield keys.topic(name), frame
@@ -230,6 +246,7 @@ class ParkScenario:
         p = self.params
         return {"generator": "tta sim", "scenario": p.scenario, "seed": str(p.seed), "seconds": repr(p.seconds),
                 "speed_m_s": repr(p.speed_m_s), "lidar_rate_hz": repr(p.lidar_rate_hz), "lidar_columns": str(p.columns),
+                "camera_rate_hz": repr(p.lidar_rate_hz / p.camera_every),
                 "scans": str(self.n_scans), "camera": str(self.render_camera is not None), "robot": p.robot}
 
     def write(self, path: Path, progress: Callable[[int], None] | None = None) -> dict:
