@@ -8,19 +8,20 @@ up to ``hold_ms``; a scan with no cube within ``tolerance_ms`` is counted (``no_
 published, all points flagged. A scan after the newest cube is fused at once when the camera's next
 cube cannot be closer (the scan is within half the camera's recent period of the newest cube and
 within tolerance): a 10 Hz camera with a 20 Hz LiDAR would otherwise hold every other scan for one
-camera period. Until the camera's first cube (or first frame of any kind) arrives,
-scans are held up to ``first_cube_wait_ms`` instead (at most ``startup_pending`` of them): at a cold
-start the camera's path comes up later than the odometry's, and with ``hold_ms`` alone the first
-0.8 s of scans went out without spectra (8 of the 10 scans of a cold 1 s demo). If that wait runs
-out, the camera counts as lost and ``hold_ms`` applies from then on (``startup_wait_expired``). Bad cubes (missing calibration, all zero, saturated) are rejected
-with a counted FrameError, never a crash.
+camera period. Until the camera's first cube (or first frame of any kind) arrives, scans are held
+up to ``first_cube_wait_ms`` instead (at most ``startup_pending`` of them): at a cold start the
+camera's path comes up later than the odometry's, and with ``hold_ms`` alone the first 0.8 s of
+scans went out without spectra (8 of the 10 scans of a cold 1 s demo). If that wait runs out, the
+camera counts as lost and ``hold_ms`` applies from then on (``startup_wait_expired``).
+Bad cubes (missing calibration, all zero, saturated) are rejected with a counted FrameError, never
+a crash.
 
 Options (``--opt key=value`` or ``[services.fusion]``): ``metric`` (ndvi; any of the 13),
 ``method`` (index | model), ``model`` (class-model TOML, default the shipped MUUFL fit),
-``tolerance_ms`` (60), ``hold_ms`` (100), ``first_cube_wait_ms`` (3000), ``startup_pending`` (64), ``cube_buffer`` (32 cubes held at most, waiting for
-late scans), ``cube_keep`` (8: of those, the most that are older than the newest fused scan),
-``prior_density_kg_m2`` (max class
-density), ``zbuffer_cell_px`` (2), ``zbuffer_tol_m`` (0.3), ``zbuffer_tol_rel`` (0.05),
+``tolerance_ms`` (60), ``hold_ms`` (100), ``first_cube_wait_ms`` (3000), ``startup_pending`` (64),
+``cube_buffer`` (32 cubes held at most, waiting for late scans), ``cube_keep`` (8: of those, the
+most that are older than the newest fused scan), ``prior_density_kg_m2`` (max class density),
+``zbuffer_cell_px`` (2), ``zbuffer_tol_m`` (0.3), ``zbuffer_tol_rel`` (0.05),
 ``index_width`` (0.2), ``blue_nm`` (surrogate blue band; default the shortest), ``threshold_alpha``
 (0.2), ``initial_threshold``, ``saturated_fraction`` (0.5), ``frame`` (lidar | world).
 
@@ -170,7 +171,7 @@ class Fusion(Service):
                      or self._no_closer_cube_coming(scan.stamp_ns, newest))
             if not ready:
                 return
-            if self.starting and not force:  # the first wait ran out (or overflowed): no camera, the normal hold from now on
+            if self.starting and not force:  # the first wait ran out (or overflowed): no camera, hold_ms from now on
                 self.starting = False
                 self.stats["startup_wait_expired"] += 1
                 self.log.warning("no_camera_yet service=fusion waited_s=%.1f scans_held=%d (fused without "
