@@ -13,8 +13,9 @@ per ``idle_republish_s``.
 
 The default rate limit sits above the 10 Hz LiDAR on purpose: at exactly the input's rate, one
 burst (two updates after a stall) left the bucket empty for good, and from then on every update
-that came a little early was held back for the timer (277 of 571 builds in a 60 s 10 Hz bench). A grid's ``stamp_ns`` and latency origin are those of the newest map update
-in it (its content), not of the newer pose it may be centred on (``robot_xy_yaw``).
+that came a little early was held back for the timer (300–307 of 561–566 builds in 60 s 10 Hz
+benches; 74–80 at 12 Hz). A grid's ``stamp_ns`` and latency origin are those of the newest map
+update in it (its content), not of the newer pose it may be centred on (``robot_xy_yaw``).
 
 Queryable ``tta/<robot>/grid?x0=…;y0=…;x1=…;y1=…;layers=a,b;compress=zstd`` answers any window in
 world metres (default: the whole latest grid) and any layers (default: all) as a ``tta.Grid/1``
@@ -23,8 +24,8 @@ frame on the same cell lattice; cells outside the latest grid get the layer's fi
 is the zstd-compressed msgpack frame (it starts with the zstd magic ``28 b5 2f fd``; msgpack frames
 never do) — :func:`decode_grid_reply` handles both.
 
-Options (``--opt`` or ``[services.grid_publisher]``): ``max_hz`` (12), ``pose_wait_s`` (0.1), ``tick_hz``, ``size_m`` (40), ``resolution_m``
-(0.1), ``unknown_kg_m2`` (default the robot mass), ``robot_height_m`` (default the profile height),
+Options (``--opt`` or ``[services.grid_publisher]``): ``max_hz`` (12), ``pose_wait_s`` (0.1), ``tick_hz``,
+``size_m`` (40), ``resolution_m`` (0.1), ``unknown_kg_m2`` (default the robot mass), ``robot_height_m`` (default the profile height),
 ``tile_m`` (5), ``ground_tol_m``, ``min_hits``, ``max_window_cells`` (4 000 000), ``idle_republish_s``,
 ``keep_radius_m`` (65: the local map copy is pruned to it around the robot every ``prune_every_s`` = 5 s
 of map time, so evictions lost with dropped map updates cannot make it grow; status ``pruned``).

@@ -148,10 +148,10 @@ class VoxelMap:
 
     #: slots reserved up front. The columns are ``np.zeros`` (calloc: address space, no memory until
     #: a slot is first written), so a reserve costs nothing until used and a map below it never
-    #: grows by copying: growing 0.5 → 1 M slots copied 60 MB onto fresh pages in one cloud's
-    #: handler, 177 ms here (380 ms for 1 → 2 M, ~1 s on a VM whose fresh pages fault on the host),
+    #: grows by copying: growing 0.5 → 1 M slots copied 26 MB into 52 MB of fresh pages in one
+    #: cloud's handler, 177 ms here (380 ms for 1 → 2 M; fresh pages fault on the host of this VM),
     #: a latency spike of every pipeline run whose map was still growing. 4 M slots hold the
-    #: 60 m-radius map of the hour-long soak (1.5 M voxels) with room to spare.
+    #: 60 m-radius maps of the soaks (1.5–1.8 M voxels) with room to spare.
     RESERVE = 1 << 22
 
     def __init__(self, voxel_size_m: float = 0.1, n_classes: int = 7, logodds_clamp: float = 4.0,
