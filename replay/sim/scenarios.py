@@ -64,7 +64,7 @@ class SimParams(BaseModel):
     @field_validator("camera_rate_hz")
     @classmethod
     def _camera_rate(cls, v: float | None, info) -> float | None:
-        lidar = info.data.get("lidar_rate_hz", 10.0)
+        lidar = info.data.get("lidar_rate_hz", cls.model_fields["lidar_rate_hz"].default)
         if v is not None and (v > lidar or abs(lidar / v - round(lidar / v)) > 1e-6):
             raise ValueError(f"must divide the LiDAR rate {lidar:g} Hz (one camera frame every k-th sweep)")
         return v

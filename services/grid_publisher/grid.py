@@ -126,7 +126,7 @@ class VoxelStore:
 
     def _main_live(self) -> tuple[np.ndarray, np.ndarray]:
         """(keys, slots) of the live entries of the main run, in key order."""
-        if len(self._mk) + len(self._bk) == self._live:
+        if not self._dead_entries():
             return self._mk, self._ms
         ok = self._alive[self._ms]
         return self._mk[ok], self._ms[ok]
@@ -179,8 +179,9 @@ class VoxelStore:
             # memory every time, whose first touch costs more than the gather (page faults)
             n = len(order)
             row_bytes = {f: a[:1].nbytes for f, a in self._a.items()}
-            if self._scratch.nbytes < max(row_bytes.values()) * n:  # sized for the whole capacity: once
-                self._scratch = np.empty(max(row_bytes.values()) * len(self._alive), np.uint8)
+            widest = max(row_bytes.values())
+            if self._scratch.nbytes < widest * n:  # sized for the whole capacity: once
+                self._scratch = np.empty(widest * len(self._alive), np.uint8)
             for f, a in self._a.items():
                 tmp = self._scratch[: row_bytes[f] * n].view(a.dtype).reshape((n,) + a.shape[1:])
                 np.take(a, order, axis=0, out=tmp, mode="clip")  # "raise" would buffer out: one more copy
