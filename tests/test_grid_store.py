@@ -60,9 +60,9 @@ def test_the_buffered_store_equals_a_dictionary_over_random_updates_evictions_an
         ev = np.concatenate(evk)
         up = _update(rng, ijk, seq, ev, full=full)
         before = {} if full else dict(ref)
-        free_before = len(st._free)
+        free_before = len(st._slots.free)
         st.apply(up, min_hits=min_hits)
-        reused += 0 < len(st._free) < free_before  # new voxels took the slots of evicted ones
+        reused += 0 < len(st._slots.free) < free_before  # new voxels took the slots of evicted ones
         ref = apply_to_model({} if full else ref, up, ijk, ev)
         seen = np.concatenate([seen, ijk])[-5000:]
         merged_states += not len(st._bk) and not st._dead_entries()

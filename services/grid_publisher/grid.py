@@ -40,6 +40,7 @@ import numpy as np
 
 from common.codec import FrameError
 from common.frames import MapUpdate
+from common.slot_columns import SlotColumns
 from common.sorted_keys import concat_ranges, find_sorted, merge_positions, range_bounds
 from services.grid_publisher.ground import GroundModel, GroundSettings
 
@@ -95,23 +96,29 @@ class VoxelStore:
         self.last_membership_sign = np.zeros(0, np.int8)
         self.clear()
 
-    def _alloc(self, cap: int) -> dict[str, np.ndarray]:
-        return {f: np.zeros((cap,) + shp, dt) for f, (dt, shp) in self._DTYPES.items()}
-
     def clear(self) -> None:
-        self._a = self._alloc(0)
-        self._alive = np.zeros(0, bool)
-        self._n = self._live = 0           # slots handed out (live, dead or free); live voxels
+        # the attributes by slot, and whether a slot holds a live voxel (common.slot_columns)
+        self._slots = SlotColumns(self._DTYPES | {"alive": (bool, ())}, self.RESERVE)
+        self._a = self._slots.cols         # the same dict until the next clear (growth replaces its arrays)
+        self._live = 0                     # live voxels
         self._mk = np.zeros(0, np.int64)   # main index: sorted keys (dead entries included) ...
         self._ms = np.zeros(0, np.int64)   # ... and their slots
         self._bk = np.zeros(0, np.int64)   # side buffer: sorted new keys (all live) ...
         self._bi = np.zeros(0, np.int64)   # ... and their slots
-        self._free = np.zeros(0, np.int64)  # slots no index entry refers to
         self._merges = 0
         self._scratch = np.zeros(0, np.uint8)  # the re-layout's gather buffer, kept for the next one
 
     def __len__(self) -> int:
         return self._live
+
+    @property
+    def _n(self) -> int:
+        """Slots handed out so far (live, dead or free)."""
+        return self._slots.used
+
+    @property
+    def _alive(self) -> np.ndarray:
+        return self._a["alive"]
 
     def _dead_entries(self) -> int:
         return len(self._mk) + len(self._bk) - self._live
@@ -158,8 +165,8 @@ class VoxelStore:
 
     #: every this many merges also lays the attributes out in key order again (see :meth:`compact`)
     RELAYOUT_EVERY = 4
-    #: slots reserved by the first insert: ``np.zeros`` is address space until a slot is written, so
-    #: a map below it never grows by copying (as the map keeper's ``VoxelMap.RESERVE``)
+    #: slots reserved up front (:mod:`common.slot_columns`: address space until written, so a map
+    #: below it never grows by copying), as the map keeper's ``VoxelMap.RESERVE``
     RESERVE = 1 << 22
 
     def compact(self, relayout: bool | None = None) -> None:
@@ -178,22 +185,23 @@ class VoxelStore:
             # in place, one column at a time through one scratch buffer: new arrays would be fresh
             # memory every time, whose first touch costs more than the gather (page faults)
             n = len(order)
-            row_bytes = {f: a[:1].nbytes for f, a in self._a.items()}
+            row_bytes = {f: self._a[f][:1].nbytes for f in self._DTYPES}
             widest = max(row_bytes.values())
             if self._scratch.nbytes < widest * n:  # sized for the whole capacity: once
-                self._scratch = np.empty(widest * len(self._alive), np.uint8)
-            for f, a in self._a.items():
+                self._scratch = np.empty(widest * self._slots.capacity, np.uint8)
+            for f in self._DTYPES:
+                a = self._a[f]
                 tmp = self._scratch[: row_bytes[f] * n].view(a.dtype).reshape((n,) + a.shape[1:])
                 np.take(a, order, axis=0, out=tmp, mode="clip")  # "raise" would buffer out: one more copy
                 a[:n] = tmp
             self._alive[:n] = True
             self._alive[n:self._n] = False  # beyond _n nothing was ever written (the reserve stays untouched)
-            self._n = self._live = n
+            self._slots.reset(n)
+            self._live = n
             self._mk, self._ms = self._a["keys"][:n].copy(), np.arange(n)
-            self._free = np.zeros(0, np.int64)
         else:
             self._mk, self._ms = self._a["keys"][order], order
-            self._free = np.flatnonzero(~self._alive[:self._n])
+            self._slots.reset(self._n, free=np.flatnonzero(~self._alive[:self._n]))  # the dead slots
         self._bk = np.zeros(0, np.int64)
         self._bi = np.zeros(0, np.int64)
 
@@ -211,25 +219,6 @@ class VoxelStore:
     def ijk(self) -> np.ndarray:
         """(M, 3) int32 voxel indices, in key order."""
         return self.ijk_
-
-    def _new_slots(self, k: int) -> np.ndarray:
-        """``k`` slots for new voxels: free ones first, then fresh ones (growing geometrically)."""
-        take = min(k, len(self._free))
-        got = self._free[:take]
-        self._free = self._free[take:]
-        rest = k - take
-        if rest:
-            if self._n + rest > len(self._alive):
-                cap = max(2 * len(self._alive), self._n + rest, self.RESERVE)
-                new = self._alloc(cap)
-                for f, a in self._a.items():
-                    new[f][:self._n] = a[:self._n]
-                na = np.zeros(cap, bool)
-                na[:self._n] = self._alive[:self._n]
-                self._a, self._alive = new, na
-            got = np.concatenate([got, np.arange(self._n, self._n + rest)])
-            self._n += rest
-        return got
 
     def apply(self, up: MapUpdate, min_hits: int = 1) -> np.ndarray | None:
         """Apply one update; returns the (M, 3) ijk of the voxels that can change a cell (None =
@@ -315,7 +304,7 @@ class VoxelStore:
             app = fresh & ~rev
             k = int(app.sum())
             if k:
-                s = self._new_slots(k)
+                s = self._slots.take(k)  # every field is written below: no zeroing
                 A, alive = self._a, self._alive  # growth replaces the arrays
                 A["keys"][s] = new_keys[app]
                 for f, v in vals.items():

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.slot_columns import SlotColumns
 from common.sorted_keys import concat_ranges, find_sorted, merge_positions
 
 BITS = 21
@@ -146,12 +147,9 @@ class VoxelMap:
     COLUMNS = {"hits": np.uint32, "dmax": np.float32, "dmean": np.float32, "logodds": np.float32,
                "last_seen": np.int64}
 
-    #: slots reserved up front. The columns are ``np.zeros`` (calloc: address space, no memory until
-    #: a slot is first written), so a reserve costs nothing until used and a map below it never
-    #: grows by copying: growing 0.5 → 1 M slots copied 26 MB into 52 MB of fresh pages in one
-    #: cloud's handler, 177 ms here (380 ms for 1 → 2 M; fresh pages fault on the host of this VM),
-    #: a latency spike of every pipeline run whose map was still growing. 4 M slots hold the
-    #: 60 m-radius maps of the soaks (1.5–1.8 M voxels) with room to spare.
+    #: slots reserved up front (:mod:`common.slot_columns`: address space until written, no growth
+    #: copies below it; growing 0.5 → 1 M slots cost 177 ms in one cloud's handler, 1 → 2 M 380 ms).
+    #: 4 M slots hold the 60 m-radius maps of the soaks (1.5–1.8 M voxels) with room to spare.
     RESERVE = 1 << 22
 
     def __init__(self, voxel_size_m: float = 0.1, n_classes: int = 7, logodds_clamp: float = 4.0,
@@ -164,10 +162,9 @@ class VoxelMap:
         self._ms = np.zeros(0, np.int32)  # ... and their slots
         self._bk = np.zeros(0, np.int64)  # side index of recent inserts (sorted, disjoint from the main one)
         self._bs = np.zeros(0, np.int32)
-        self._cols = {k: np.zeros(capacity, t) for k, t in self.COLUMNS.items()}
-        self._cols["class_score"] = np.zeros((capacity, self.n_classes), np.float32)
-        self._free = np.zeros(0, np.int32)
-        self._used = 0  # slots [0, _used) have been handed out at least once
+        specs = {k: (t, ()) for k, t in self.COLUMNS.items()} | {"class_score": (np.float32, (self.n_classes,))}
+        self._slots = SlotColumns(specs, capacity, slot_dtype=np.int32)
+        self._cols = self._slots.cols  # the same dict for the map's life (growth replaces its arrays)
         self.removals = 0  # removals/evictions that freed slots (_drop)
         self._drops: list[tuple[int, np.ndarray]] = []  # the last few drops: (removals after it, keys removed)
 
@@ -216,12 +213,12 @@ class VoxelMap:
 
     @property
     def capacity(self) -> int:
-        return len(self._cols["hits"])
+        return self._slots.capacity
 
     @property
     def slots_used(self) -> int:
         """Highest slot count ever handed out (freed slots are reused first): the columns' touched part."""
-        return self._used
+        return self._slots.used
 
     @property
     def bytes_per_voxel(self) -> int:
@@ -233,32 +230,7 @@ class VoxelMap:
     def nbytes(self) -> int:
         """Bytes of the map's arrays in use: the columns up to the highest slot ever handed out (the
         reserve beyond it is address space only, see :attr:`RESERVE`) plus the index arrays."""
-        cols = sum(a[: self._used].nbytes for a in self._cols.values())
-        return int(cols + self._mk.nbytes + self._ms.nbytes + self._bk.nbytes + self._bs.nbytes + self._free.nbytes)
-
-    # slots ------------------------------------------------------------------------------------
-    def _grow(self, need: int) -> None:
-        cap = self.capacity
-        if need <= cap:
-            return
-        new_cap = max(need, 2 * cap)
-        for k, a in self._cols.items():
-            b = np.zeros((new_cap,) + a.shape[1:], a.dtype)
-            b[:cap] = a
-            self._cols[k] = b
-
-    def _alloc(self, n: int) -> np.ndarray:
-        take = min(n, len(self._free))
-        got = self._free[len(self._free) - take:]
-        self._free = self._free[: len(self._free) - take]
-        rest = n - take
-        if rest:
-            self._grow(self._used + rest)
-            got = np.concatenate([got, np.arange(self._used, self._used + rest, dtype=np.int32)])
-            self._used += rest
-        for a in self._cols.values():
-            a[got] = 0
-        return got
+        return int(self._slots.nbytes_used + self._mk.nbytes + self._ms.nbytes + self._bk.nbytes + self._bs.nbytes)
 
     # updates ----------------------------------------------------------------------------------
     def apply(self, delta: VoxelDelta) -> np.ndarray:
@@ -270,7 +242,7 @@ class VoxelMap:
         found, slot = self._find(u)
         new = ~found
         if new.any():
-            new_slots = self._alloc(int(new.sum()))
+            new_slots = self._slots.take(int(new.sum()), zero=True)  # rows accumulate: zeroed
             slot[new] = new_slots
             pos = np.searchsorted(self._bk, u[new])
             self._bk = np.insert(self._bk, pos, u[new])
@@ -329,7 +301,7 @@ class VoxelMap:
             removed.sort()
         self.removals += 1
         self._drops = self._drops[-(self.DROPS_KEPT - 1):] + [(self.removals, removed)]
-        self._free = np.concatenate([self._free, self._ms[main_pos], self._bs[side_pos]])
+        self._slots.release(np.concatenate([self._ms[main_pos], self._bs[side_pos]]))
         if len(main_pos):
             self._mk, self._ms = np.delete(self._mk, main_pos), np.delete(self._ms, main_pos)
         if len(side_pos):
@@ -442,5 +414,5 @@ class VoxelMap:
         m._ms = np.arange(n, dtype=np.int32)
         for k in m._cols:
             m._cols[k][:n] = state[k]
-        m._used = n
+        m._slots.reset(n)
         return m
