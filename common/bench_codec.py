@@ -4,6 +4,8 @@ publisher→subscriber latency between two processes for ~1 MB frames, raw bytes
 The codec path times encode on the publisher and decode on the subscriber, so the overhead is what
 a service really pays on top of Zenoh. Two latency runs: paced at ``--hz`` (the processes idle
 between messages, as between sensor frames) and ping-pong (back to back, zenoh's z_ping method).
+``codec_floor_pct`` is what even a codec with no Python cost would add in the paced run: one copy of
+the array bytes and one finiteness pass, timed cold as they are there (:func:`measure_floor`).
 """
 from __future__ import annotations
 
@@ -190,6 +192,36 @@ def measure_latency(messages: int, hz: float, no_shm: bool, points: int = 46_000
     return res
 
 
+def measure_floor(messages: int, hz: float, points: int = 46_000) -> dict:
+    """What any codec must pay in the paced run's conditions, with no Python cost at all: one copy of
+    the frame's array bytes into a payload (the encode side) and one finiteness pass over a freshly
+    copied payload's float arrays (the decode side, as the schema asks). Timed one each per period
+    of idle time, as the codec path is: between sensor frames the data is cold in this VM's caches
+    (measured here: 150–170 µs for each pass over ~1 MB, against 25–50 µs back to back)."""
+    frame = lidar_scan(points)
+    arrays = [frame.points, frame.intensity, frame.point_time_s, frame.ring]
+    floats = [a for a in arrays if a.dtype.kind == "f"]
+    payload = b"".join(memoryview(a).cast("B") for a in floats)
+    view = memoryview(payload)
+    copy_us, finite_us = [], []
+    period = 1.0 / hz if hz > 0 else 0.0
+    for _ in range(max(1, messages // 2)):
+        time.sleep(period)
+        t0 = time.perf_counter()
+        b"".join(memoryview(a).cast("B") for a in arrays)
+        copy_us.append((time.perf_counter() - t0) * 1e6)
+        time.sleep(period)
+        fresh = view.tobytes()  # as the subscriber's to_bytes() leaves it, not timed
+        t0 = time.perf_counter()
+        off = 0
+        for a in floats:
+            n = a.nbytes
+            np.isfinite(np.frombuffer(fresh, a.dtype, a.size, off)).all()
+            off += n
+        finite_us.append((time.perf_counter() - t0) * 1e6)
+    return {"copy_us_p50": float(np.median(copy_us)), "finite_us_p50": float(np.median(finite_us))}
+
+
 def _overhead(lat: dict) -> float:
     return (lat["codec"]["p50_ms"] - lat["raw"]["p50_ms"]) / lat["raw"]["p50_ms"] * 100.0
 
@@ -199,6 +231,8 @@ def main(args: argparse.Namespace) -> int:
     grid = time_roundtrip(grid_frame(), args.repeat)
     paced = measure_latency(args.messages, args.hz, args.no_shm)
     pp = measure_latency(args.messages, 0.0, args.no_shm)
+    floor = measure_floor(args.messages, args.hz)
+    floor_pct = (floor["copy_us_p50"] + floor["finite_us_p50"]) / 1e3 / paced["raw"]["p50_ms"] * 100.0
     print(f"{'what':<34}{'bytes':>10}{'encode us':>12}{'decode us':>12}{'MB/s':>10}")
     for name, r in (("LidarScan 64k points", scan), ("Grid 400x400x6", grid)):
         print(f"{name:<34}{r['bytes']:>10}{r['encode_us']:>12.0f}{r['decode_us']:>12.0f}{r['mb_per_s']:>10.0f}")
@@ -209,6 +243,8 @@ def main(args: argparse.Namespace) -> int:
             extra = (f"{lat['inline_encode_us_p50']:>12.0f}{lat['inline_decode_us_p50']:>12.0f}" if k == "codec" else "")
             print(f"  {name + ', ' + label:<44}{r['p50_ms']:>8.3f}{r['p95_ms']:>12.3f}{extra}")
         print(f"  {name}: codec overhead on p50 {_overhead(lat):.1f} % (target <= 20 %)")
+    print(f"  floor at {args.hz:g} Hz, no Python at all: array copy {floor['copy_us_p50']:.0f} us + finiteness pass "
+          f"{floor['finite_us_p50']:.0f} us = {floor_pct:.1f} % of the raw p50")
     raw, cod = paced["raw"], paced["codec"]
     write_json(args.json, {
         "scan_roundtrip_us": scan["roundtrip_us"], "grid_roundtrip_us": grid["roundtrip_us"],
@@ -216,6 +252,8 @@ def main(args: argparse.Namespace) -> int:
         "latency_codec_p50_ms": cod["p50_ms"], "latency_codec_p95_ms": cod["p95_ms"],
         "latency_frame_bytes": paced["bytes"], "codec_overhead_pct": _overhead(paced), "paced_hz": args.hz,
         "shm": not args.no_shm,
+        "floor_copy_us_p50": floor["copy_us_p50"], "floor_finite_us_p50": floor["finite_us_p50"],
+        "codec_floor_pct": floor_pct,
         "inline_encode_us_p50": paced["inline_encode_us_p50"], "inline_decode_us_p50": paced["inline_decode_us_p50"],
         "pingpong": {"latency_raw_p50_ms": pp["raw"]["p50_ms"], "latency_raw_p95_ms": pp["raw"]["p95_ms"],
                      "latency_codec_p50_ms": pp["codec"]["p50_ms"], "latency_codec_p95_ms": pp["codec"]["p95_ms"],
