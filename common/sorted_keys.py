@@ -15,10 +15,11 @@ def concat_ranges(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return np.repeat(lo - np.r_[0, np.cumsum(n)[:-1]], n) + np.arange(tot)
 
 
-def merge_positions(main: np.ndarray, side: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Where the sorted keys ``main`` and ``side`` (disjoint) land in their sorted merge:
-    (positions of the ``side`` keys, mask of the positions that take the ``main`` keys, in order)."""
-    dest = np.searchsorted(main, side) + np.arange(len(side))
+def merge_positions(main: np.ndarray, side: np.ndarray, side_first: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Where the sorted keys ``main`` and ``side`` land in their sorted merge: (positions of the
+    ``side`` keys, mask of the positions that take the ``main`` keys, in order). Equal keys: the
+    ``side`` ones first (``side_first``), else after those of ``main``; ``side``'s own order is kept."""
+    dest = np.searchsorted(main, side, "left" if side_first else "right") + np.arange(len(side))
     from_main = np.ones(len(main) + len(side), bool)
     from_main[dest] = False
     return dest, from_main

@@ -25,6 +25,21 @@ def test_find_sorted_concat_ranges_and_merge_positions_match_plain_python():
         assert merged.tolist() == sorted(keys.tolist() + side.tolist())
 
 
+def test_merge_positions_with_ties_is_np_insert_at_the_chosen_side():
+    """Equal values: ``side_first=False`` is np.insert at searchsorted(…, "right"), True at "left";
+    tagged values show which element lands where, not only that the merge is sorted."""
+    rng = np.random.default_rng(4)
+    for trial in range(300):
+        main = np.sort(rng.integers(0, 8, int(rng.integers(0, 20)))).astype(float)
+        side = np.sort(rng.integers(0, 8, int(rng.integers(0, 10)))).astype(float)
+        tag_main, tag_side = np.arange(len(main)), 100 + np.arange(len(side))
+        for first, how in ((True, "left"), (False, "right")):
+            dest, from_main = merge_positions(main, side, side_first=first)
+            tags = np.empty(len(main) + len(side), np.int64)
+            tags[dest], tags[from_main] = tag_side, tag_main
+            assert tags.tolist() == np.insert(tag_main, np.searchsorted(main, side, how), tag_side).tolist(), trial
+
+
 def test_range_bounds_give_the_keys_of_each_inclusive_range():
     rng = np.random.default_rng(3)
     for trial in range(300):

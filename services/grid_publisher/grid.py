@@ -874,8 +874,9 @@ class GridBuilder:
         extra_C: list[np.ndarray] = []
         if self._rebuild_bands:
             self._near = {}
-        for t in list(self._near):  # forget tiles no longer active
-            if not len(active_keys(np.array([t], np.int64))):
+        if self._near:  # forget tiles no longer active
+            known = np.fromiter(self._near, np.int64, len(self._near))
+            for t in np.setdiff1d(known, active_keys(known), assume_unique=True).tolist():
                 del self._near[t]
         if adaptive:
             cap = max(floor, self.s.max_ground_tol_m)
@@ -966,10 +967,11 @@ def _multiset_update(near: tuple[np.ndarray, ...], h: np.ndarray, R: np.ndarray,
     hs, Rs, Cs, Ks = near
     add, rm = sign > 0, sign < 0
     if add.any():
-        o = np.argsort(h[add], kind="stable")
-        pos = np.searchsorted(hs, h[add][o], "right")
-        hs, Rs, Cs, Ks = (np.insert(hs, pos, h[add][o]), np.insert(Rs, pos, R[add][o]), np.insert(Cs, pos, C[add][o]),
-                          np.insert(Ks, pos, key[add][o]))
+        # what np.insert(a, searchsorted(hs, new, "right"), new) gives, with the positions worked out
+        # once for the four arrays instead of in each of four np.insert calls (~46 tiles per build)
+        o = np.flatnonzero(add)[np.argsort(h[add], kind="stable")]
+        dest, old = merge_positions(hs, h[o], side_first=False)
+        hs, Rs, Cs, Ks = (_merged(a, v[o], dest, old) for a, v in ((hs, h), (Rs, R), (Cs, C), (Ks, key)))
     if rm.any():
         rh = h[rm]
         pos = np.searchsorted(hs, rh, "left")
@@ -978,8 +980,18 @@ def _multiset_update(near: tuple[np.ndarray, ...], h: np.ndarray, R: np.ndarray,
         if not (np.array_equal(hs[pos], rh) and np.array_equal(Ks[pos], key[rm]) and np.array_equal(Rs[pos], R[rm])
                 and np.array_equal(Cs[pos], C[rm])):
             return None
-        hs, Rs, Cs, Ks = np.delete(hs, pos), np.delete(Rs, pos), np.delete(Cs, pos), np.delete(Ks, pos)
+        kept = np.ones(len(hs), bool)
+        kept[pos] = False
+        hs, Rs, Cs, Ks = hs[kept], Rs[kept], Cs[kept], Ks[kept]
     return hs, Rs, Cs, Ks
+
+
+def _merged(a: np.ndarray, new: np.ndarray, dest: np.ndarray, old: np.ndarray) -> np.ndarray:
+    """``a`` with ``new`` placed at ``dest`` and ``a``'s values at the positions ``old`` marks."""
+    out = np.empty(len(old), a.dtype)
+    out[dest] = new
+    out[old] = a
+    return out
 
 
 def _band_of_sorted(hs: np.ndarray, voxel_size_m: float, s: GridSettings) -> float:
