@@ -110,7 +110,10 @@ def test_rgb_indices_take_colour_from_the_rgb_camera(spawn, session):
     img[:] = (60, 120, 30)
     pub_rgb.put(encode(RgbImage(robot="r1", seq=0, stamp_ns=1_000_000_000, frame_id="camera", image=img, K=K,
                                 distortion=np.zeros(5), T_cam_lidar=T_CAM_LIDAR)))
-    assert wait_for(lambda: (x := status_of(session, "fusion")) and x["inputs"]["rgb"]["received"] == 1, 5)
+    # handled, not only received: the inbox serves its inputs round robin, so a cube and scan sent
+    # while the image still waited in its queue could be fused before it (seen once in CI)
+    assert wait_for(lambda: (x := status_of(session, "fusion")) and x["inputs"]["rgb"]["received"] == 1
+                    and x["processed"] == 1, 5)
     pub_cube.put(encode(cube(0, 1_000_000_000)))
     pub_scan.put(encode(scan(0, 1_000_000_000)))
     assert wait_for(lambda: len(got) == 1, 10), proc.log()
