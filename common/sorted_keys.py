@@ -25,6 +25,16 @@ def merge_positions(main: np.ndarray, side: np.ndarray, side_first: bool = True)
     return dest, from_main
 
 
+def merged(main: np.ndarray, side: np.ndarray, dest: np.ndarray, from_main: np.ndarray) -> np.ndarray:
+    """The merge of :func:`merge_positions` for one array: ``side``'s values at ``dest``, ``main``'s
+    at the positions ``from_main`` marks (in ``main``'s dtype). Several arrays that follow the same
+    keys share one call of :func:`merge_positions`."""
+    out = np.empty(len(from_main), main.dtype)
+    out[dest] = side
+    out[from_main] = main
+    return out
+
+
 def find_sorted(keys: np.ndarray, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(hit, pos) of ``queries`` in the sorted ``keys``: ``keys[pos[q]] == queries[q]`` where
     ``hit[q]``; ``pos`` is clipped into range (0 for an empty ``keys``, where nothing hits)."""

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.sorted_keys import concat_ranges, find_sorted, merge_positions, range_bounds
+from common.sorted_keys import concat_ranges, find_sorted, merge_positions, merged, range_bounds
 
 
 def test_find_sorted_concat_ranges_and_merge_positions_match_plain_python():
@@ -20,9 +20,7 @@ def test_find_sorted_concat_ranges_and_merge_positions_match_plain_python():
         assert concat_ranges(lo, hi).tolist() == [i for a, b in zip(lo, hi, strict=True) for i in range(a, b)]
         side = np.setdiff1d(np.unique(q), keys)
         dest, from_main = merge_positions(keys, side)
-        merged = np.empty(len(keys) + len(side), np.int64)
-        merged[dest], merged[from_main] = side, keys
-        assert merged.tolist() == sorted(keys.tolist() + side.tolist())
+        assert merged(keys, side, dest, from_main).tolist() == sorted(keys.tolist() + side.tolist())
 
 
 def test_merge_positions_with_ties_is_np_insert_at_the_chosen_side():
@@ -34,9 +32,7 @@ def test_merge_positions_with_ties_is_np_insert_at_the_chosen_side():
         side = np.sort(rng.integers(0, 8, int(rng.integers(0, 10)))).astype(float)
         tag_main, tag_side = np.arange(len(main)), 100 + np.arange(len(side))
         for first, how in ((True, "left"), (False, "right")):
-            dest, from_main = merge_positions(main, side, side_first=first)
-            tags = np.empty(len(main) + len(side), np.int64)
-            tags[dest], tags[from_main] = tag_side, tag_main
+            tags = merged(tag_main, tag_side, *merge_positions(main, side, side_first=first))
             assert tags.tolist() == np.insert(tag_main, np.searchsorted(main, side, how), tag_side).tolist(), trial
 
 

@@ -41,7 +41,7 @@ import numpy as np
 from common.codec import FrameError
 from common.frames import MapUpdate
 from common.slot_columns import SlotColumns
-from common.sorted_keys import concat_ranges, find_sorted, merge_positions, range_bounds
+from common.sorted_keys import concat_ranges, find_sorted, merge_positions, merged, range_bounds
 from services.grid_publisher.ground import GroundModel, GroundSettings
 
 _OFF = 1 << 20
@@ -143,11 +143,7 @@ class VoxelStore:
         mk, ms = self._main_live()
         if not len(self._bk):
             return ms
-        dest, mask = merge_positions(mk, self._bk)
-        out = np.empty(len(mask), np.int64)
-        out[dest] = self._bi
-        out[mask] = ms
-        return out
+        return merged(ms, self._bi, *merge_positions(mk, self._bk))
 
     def range_slots(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         """Slots of the live voxels with lo[q] ≤ key ≤ hi[q] for the disjoint sorted ranges q, in key order."""
@@ -971,7 +967,7 @@ def _multiset_update(near: tuple[np.ndarray, ...], h: np.ndarray, R: np.ndarray,
         # once for the four arrays instead of in each of four np.insert calls (~46 tiles per build)
         o = np.flatnonzero(add)[np.argsort(h[add], kind="stable")]
         dest, old = merge_positions(hs, h[o], side_first=False)
-        hs, Rs, Cs, Ks = (_merged(a, v[o], dest, old) for a, v in ((hs, h), (Rs, R), (Cs, C), (Ks, key)))
+        hs, Rs, Cs, Ks = (merged(a, v[o], dest, old) for a, v in ((hs, h), (Rs, R), (Cs, C), (Ks, key)))
     if rm.any():
         rh = h[rm]
         pos = np.searchsorted(hs, rh, "left")
@@ -984,14 +980,6 @@ def _multiset_update(near: tuple[np.ndarray, ...], h: np.ndarray, R: np.ndarray,
         kept[pos] = False
         hs, Rs, Cs, Ks = hs[kept], Rs[kept], Cs[kept], Ks[kept]
     return hs, Rs, Cs, Ks
-
-
-def _merged(a: np.ndarray, new: np.ndarray, dest: np.ndarray, old: np.ndarray) -> np.ndarray:
-    """``a`` with ``new`` placed at ``dest`` and ``a``'s values at the positions ``old`` marks."""
-    out = np.empty(len(old), a.dtype)
-    out[dest] = new
-    out[old] = a
-    return out
 
 
 def _band_of_sorted(hs: np.ndarray, voxel_size_m: float, s: GridSettings) -> float:

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.slot_columns import SlotColumns
-from common.sorted_keys import concat_ranges, find_sorted, merge_positions
+from common.sorted_keys import concat_ranges, find_sorted, merge_positions, merged
 
 BITS = 21
 BIAS = 1 << (BITS - 1)
@@ -190,11 +190,7 @@ class VoxelMap:
         if not len(self._bk):
             return
         dest, main = merge_positions(self._mk, self._bk)
-        n = len(main)
-        keys, slots = np.empty(n, np.int64), np.empty(n, np.int32)
-        keys[dest], slots[dest] = self._bk, self._bs
-        keys[main], slots[main] = self._mk, self._ms
-        self._mk, self._ms = keys, slots
+        self._mk, self._ms = merged(self._mk, self._bk, dest, main), merged(self._ms, self._bs, dest, main)
         self._bk, self._bs = np.zeros(0, np.int64), np.zeros(0, np.int32)
 
     def _find(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
