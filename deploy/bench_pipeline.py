@@ -16,7 +16,9 @@ service's status: the benchmark itself subscribes only to the small ``odom_pose`
 ``paths_scores`` unless ``--observe-all``, so it does not add a copy of every grid and cloud to the
 load it measures), CPU % and RSS MB per process over time (one sample per ``--sample`` s), and, for
 soaks, per minute: latency p50/p95 of the scores that arrived in it, RSS, CPU % per process (flat = no
-leak, no backlog; the camera's fixed work per frame makes its CPU % a yardstick of the host's speed).
+leak, no backlog; the camera's fixed work per frame makes its CPU % a yardstick of the host's speed),
+and ``capacity`` (:func:`capacity`): CPU ms per scan per process, the total against the cores, and
+the CPU of the stages one scan passes through one after the other.
 JSON keys: ``rate_hz``, ``scans_in``, ``scores_out``, ``dropped``, ``latency_ms: {p50, p95, p99}``,
 ``rss_mb_max`` and the details.
 """
@@ -24,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -60,6 +63,30 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 #: outputs the benchmark subscribes to by default: small frames (a pose, the scores) at both ends of
 #: the pipeline; the other stages' latency comes from their own status (``e2e_ms_p95``)
 OBSERVED = ("odom_pose", "paths_scores")
+
+#: the services a scan's scores pass through one after the other (the camera works beside the odometry)
+CHAIN = ("lidar_odometry", "fusion", "map_keeper", "grid_publisher", "path_scorer")
+#: services that spread one scan's work over every core (KISS-ICP's TBB loops, ``max_num_threads`` 0)
+ALL_CORES = ("lidar_odometry",)
+
+
+def capacity(cpu_pct_mean: dict[str, float | None], rate_hz: float, cpus: int) -> dict:
+    """What the run's CPU use says about the machine, from each process's mean CPU % (100 = one core):
+
+    - ``cpu_ms_per_scan``: each process's CPU per LiDAR scan, ms (mean CPU % / 100 × 1000 / rate);
+    - ``cpu_pct_total`` against ``cpu_pct_available`` (cores × 100): a total near the available
+      leaves no headroom, queues grow and drops follow;
+    - ``chain_cpu_ms_per_scan``: the CPU of the :data:`CHAIN` stages one scan passes through, each
+      divided by the cores it can use (:data:`ALL_CORES`, else one). Those stages run one after the
+      other for a scan, so its scan→scores latency cannot be shorter in this run however the
+      processes are scheduled: a latency target below it needs cheaper stages or faster cores.
+      (Measured under this run's contention, which makes each stage's work somewhat dearer than alone.)
+    """
+    per_scan = {n: round(c / 100.0 * 1e3 / rate_hz, 2) for n, c in cpu_pct_mean.items() if c is not None}
+    chain = {n: per_scan[n] / (max(cpus, 1) if n in ALL_CORES else 1) for n in CHAIN if n in per_scan}
+    total = sum(c for c in cpu_pct_mean.values() if c is not None)
+    return {"cpu_ms_per_scan": per_scan, "cpu_pct_total": round(total, 1), "cpu_pct_available": 100 * cpus,
+            "chain": [n for n in CHAIN if n in per_scan], "chain_cpu_ms_per_scan": round(sum(chain.values()), 1)}
 
 
 @dataclass
@@ -222,6 +249,7 @@ def main(args: argparse.Namespace) -> int:
                        "rss_mb_first": rss[0] if rss else None, "rss_mb_last": rss[-1] if rss else None,
                        "rss_mb_max": max(rss) if rss else None, "samples": samples if args.soak else samples[::5]}
     lat = r.latency_by_stamp_ms.get(last, [])
+    cap = capacity({n: p["cpu_pct_mean"] for n, p in procs.items()}, args.rate, os.cpu_count() or 1)
     result = {
         "service_options": options, "rate_hz": args.rate, "camera_rate_hz": args.camera_rate or args.rate, "seconds": seconds, "recording": str(recording), "passes": r.play.passes,
         "services": r.services, "missing": r.missing,
@@ -234,7 +262,7 @@ def main(args: argparse.Namespace) -> int:
         "latency_ms_by_origin_attachment": {t: percentiles(v) for t, v in r.latency_ms.items()},
         "per_stage": per_stage, "frames_out": r.counts, "feed_late_ms_max": round(r.play.late_ms_max, 1),
         "rss_mb_max": max((p["rss_mb_max"] or 0) for p in procs.values()) if procs else None,
-        "processes": procs, "restarts": r.restarts, "crashed": r.crashed,
+        "processes": procs, "capacity": cap, "restarts": r.restarts, "crashed": r.crashed,
     }
     result["latency_ms_windows"] = windows(r.latency_by_stamp_at_s.get(last, []), lat)
     if args.soak:
@@ -245,6 +273,9 @@ def main(args: argparse.Namespace) -> int:
           f"rss_mb_max={result['rss_mb_max']}", flush=True)
     for n, s in per_stage.items():
         print(f"  {n:<20} " + " ".join(f"{k}={v}" for k, v in s.items() if k != "extra"), flush=True)
+    print(f"  capacity: CPU {cap['cpu_pct_total']} % of {cap['cpu_pct_available']} %; one scan's chain "
+          f"({' > '.join(cap['chain'])}) {cap['chain_cpu_ms_per_scan']} ms of CPU; per scan: "
+          + " ".join(f"{n}={v}" for n, v in cap["cpu_ms_per_scan"].items()), flush=True)
     if r.missing:
         print("  missing: " + ", ".join(r.missing), flush=True)
     write_json(args.json, result)

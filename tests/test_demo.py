@@ -162,3 +162,20 @@ def test_pipeline_bench_retimes_frames_and_summarises_per_minute():
     assert [r["rss_mb_total"] for r in rows] == [150.0, 130.0] and [r["n"] for r in rows] == [120, 124]
     assert [r["latency_ms_p95"] for r in rows] == [100.0, 300.0]
     assert rows[0]["cpu_pct"] == {"a": 5.0, "b": 10.0} and rows[1]["cpu_pct"] == {"a": 8.0} and rows[0]["cpu_pct_total"] == 15.0
+
+
+def test_pipeline_bench_capacity_turns_cpu_percent_into_ms_per_scan_and_the_chain():
+    from deploy.bench_pipeline import CHAIN, capacity
+
+    cpu = {"router": 0.2, "camera_calibration": 18.0, "lidar_odometry": 44.0, "fusion": 12.0, "map_keeper": 18.0,
+           "grid_publisher": 36.0, "path_scorer": 5.0, "replay": None}
+    cap = capacity(cpu, rate_hz=10.0, cpus=2)
+    assert cap["cpu_ms_per_scan"]["lidar_odometry"] == 44.0 and cap["cpu_ms_per_scan"]["grid_publisher"] == 36.0
+    assert "replay" not in cap["cpu_ms_per_scan"]  # a process without samples
+    assert cap["cpu_pct_total"] == 133.2 and cap["cpu_pct_available"] == 200
+    # the odometry's KISS-ICP threads share its scan over both cores; the other stages are one core each
+    assert cap["chain"] == list(CHAIN) and cap["chain_cpu_ms_per_scan"] == 44.0 / 2 + 12 + 18 + 36 + 5
+    at20 = capacity(cpu, rate_hz=20.0, cpus=2)  # the same CPU % at twice the rate: half the work per scan
+    assert at20["cpu_ms_per_scan"]["fusion"] == 6.0 and at20["chain_cpu_ms_per_scan"] == cap["chain_cpu_ms_per_scan"] / 2
+    part = capacity({"fusion": 10.0, "map_keeper": 20.0}, rate_hz=10.0, cpus=4)  # --services subset
+    assert part["chain"] == ["fusion", "map_keeper"] and part["chain_cpu_ms_per_scan"] == 30.0
