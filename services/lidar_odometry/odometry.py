@@ -80,8 +80,10 @@ def se3_log(T: np.ndarray) -> np.ndarray:
 class OdometryConfig:
     """Odometry settings for an XT-32 on a UGV, starting from KISS-ICP's defaults.
 
-    Measured with ``tta bench odometry`` on three data sets: the park scenario (33 k-point scans,
-    drift target ≤ 1 %), ``--enclosed 60`` (full 64 k-point sweeps, rate target ≥ 20 Hz) and
+    Measured with ``tta bench odometry`` on three data sets: the park scenario (``tta sim --scenario
+    park --seconds 20 --seed 7``, 33 k-point scans, drift target ≤ 1 %; the 10 s recording that the
+    pipeline bench loops has no 20 m segments and its first metres are harder: 2.31 % there with these
+    settings), ``--enclosed 60`` (full 64 k-point sweeps, rate target ≥ 20 Hz) and
     ``--ouster`` (3 real OS1-128 frames against the shipped poses, target ≤ 5 cm):
 
     - ``voxel_size_m`` 0.5: agricultural scenes are near-field (median range ~7 m), so 0.5 m halves
