@@ -19,7 +19,8 @@ soaks, per minute: latency p50/p95 of the scores that arrived in it, RSS, CPU % 
 leak, no backlog; the camera's fixed work per frame makes its CPU % a yardstick of the host's speed),
 and ``capacity`` (:func:`capacity`): CPU ms per scan per process, the total against the cores, and
 the CPU of the stages one scan passes through one after the other.
-JSON keys: ``rate_hz``, ``scans_in``, ``scores_out``, ``dropped``, ``latency_ms: {p50, p95, p99}``,
+JSON keys: ``rate_hz``, ``scans_in``, ``scores_out``, ``dropped`` (every stage's, plus
+``dropped_before_odometry``: :func:`scans_lost_before_odometry`), ``latency_ms: {p50, p95, p99}``,
 ``rss_mb_max`` and the details.
 """
 from __future__ import annotations
@@ -163,6 +164,17 @@ class LoopFeeder:
         return st
 
 
+def scans_lost_before_odometry(scans_in: int, odometry_input: dict | None) -> int:
+    """Scans sent that the odometry neither received nor counted as dropped (``odometry_input``: its
+    status ``inputs.scan``; dropped = queue overflow + seq gaps): lost on the way (the feed publishes
+    with CongestionControl.DROP, as a sensor driver would) at the end of a run, after the last seq the
+    odometry got, where no seq gap reveals them. A 20 Hz run over capacity lost its last 19 scans so
+    with every stage at dropped=0. 0 without the odometry in the run."""
+    if not odometry_input:
+        return 0
+    return max(0, int(scans_in) - int(odometry_input.get("received", 0)) - int(odometry_input.get("dropped", 0)))
+
+
 def per_minute(at_s: list[float], latencies_ms: list[float], resources: dict, seconds: float) -> list[dict]:
     """Per minute of the run, for soaks: scores out, latency p50/p95 of the scores that arrived in
     that minute (``at_s``: arrival, s since the start), RSS summed over the processes (each one's
@@ -248,6 +260,7 @@ def main(args: argparse.Namespace) -> int:
                        "cpu_pct_max": round(float(np.max(cpu)), 1) if cpu else None,
                        "rss_mb_first": rss[0] if rss else None, "rss_mb_last": rss[-1] if rss else None,
                        "rss_mb_max": max(rss) if rss else None, "samples": samples if args.soak else samples[::5]}
+    unseen = scans_lost_before_odometry(scans_in, per_stage.get("lidar_odometry", {}).get("inputs", {}).get("scan"))
     lat = r.latency_by_stamp_ms.get(last, [])
     cap = capacity({n: p["cpu_pct_mean"] for n, p in procs.items()}, args.rate, os.cpu_count() or 1)
     result = {
@@ -255,7 +268,8 @@ def main(args: argparse.Namespace) -> int:
         "services": r.services, "missing": r.missing,
         "scans_in": scans_in, "scores_out": r.counts.get("paths_scores", 0),
         "last_stage": last, "last_stage_out": r.counts.get(last, 0) if last else 0,
-        "dropped": sum(int(s.get("dropped", 0)) for s in r.status.values()),
+        "dropped": sum(int(s.get("dropped", 0)) for s in r.status.values()) + unseen,
+        "dropped_before_odometry": unseen,
         "skipped": sum(int(s.get("skipped", 0)) for s in r.status.values()),
         "latency_ms": {**percentiles(lat), "stage": f"lidar_scan->{last}" if last else None, "measured": "by sensor stamp"},
         "latency_ms_per_stage": {t: percentiles(v) for t, v in r.latency_by_stamp_ms.items()},
@@ -268,7 +282,7 @@ def main(args: argparse.Namespace) -> int:
     if args.soak:
         result["per_minute"] = per_minute(r.latency_by_stamp_at_s.get(last, []), lat, r.resources, seconds)
     print(f"rate={args.rate:g} Hz scans_in={scans_in} scores_out={result['scores_out']} ({last}={result['last_stage_out']}) "
-          f"dropped={result['dropped']} skipped={result['skipped']} latency {result['latency_ms']['stage']} "
+          f"dropped={result['dropped']} (before the odometry {unseen}) skipped={result['skipped']} latency {result['latency_ms']['stage']} "
           f"p50={result['latency_ms']['p50']} p95={result['latency_ms']['p95']} p99={result['latency_ms']['p99']} ms "
           f"rss_mb_max={result['rss_mb_max']}", flush=True)
     for n, s in per_stage.items():

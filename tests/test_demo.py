@@ -179,3 +179,13 @@ def test_pipeline_bench_capacity_turns_cpu_percent_into_ms_per_scan_and_the_chai
     assert at20["cpu_ms_per_scan"]["fusion"] == 6.0 and at20["chain_cpu_ms_per_scan"] == cap["chain_cpu_ms_per_scan"] / 2
     part = capacity({"fusion": 10.0, "map_keeper": 20.0}, rate_hz=10.0, cpus=4)  # --services subset
     assert part["chain"] == ["fusion", "map_keeper"] and part["chain_cpu_ms_per_scan"] == 30.0
+
+
+def test_pipeline_bench_counts_scans_that_never_reached_the_odometry():
+    from deploy.bench_pipeline import scans_lost_before_odometry
+
+    # gaps inside the received seqs are already the odometry's own dropped count: not counted twice
+    assert scans_lost_before_odometry(1201, {"received": 998, "dropped": 203}) == 0
+    # the last 19 never arrived: no seq gap shows them
+    assert scans_lost_before_odometry(1201, {"received": 1182, "dropped": 0}) == 19
+    assert scans_lost_before_odometry(1201, None) == 0  # a run without the odometry
