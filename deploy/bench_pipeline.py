@@ -67,24 +67,31 @@ OBSERVED = ("odom_pose", "paths_scores")
 
 #: the services a scan's scores pass through one after the other (the camera works beside the odometry)
 CHAIN = ("lidar_odometry", "fusion", "map_keeper", "grid_publisher", "path_scorer")
-#: services that spread one scan's work over every core (KISS-ICP's TBB loops, ``max_num_threads`` 0)
-ALL_CORES = ("lidar_odometry",)
 
 
-def capacity(cpu_pct_mean: dict[str, float | None], rate_hz: float, cpus: int) -> dict:
+def odometry_cores(options: dict, cpus: int) -> int:
+    """Cores one scan's odometry can use: KISS-ICP's TBB loops take ``max_num_threads`` of them
+    (``[services.lidar_odometry]``; 0, the default, = all)."""
+    threads = int(options.get("lidar_odometry", {}).get("max_num_threads", 0) or 0)
+    return min(threads, cpus) if threads > 0 else cpus
+
+
+def capacity(cpu_pct_mean: dict[str, float | None], rate_hz: float, cpus: int,
+             cores: dict[str, int] | None = None) -> dict:
     """What the run's CPU use says about the machine, from each process's mean CPU % (100 = one core):
 
     - ``cpu_ms_per_scan``: each process's CPU per LiDAR scan, ms (mean CPU % / 100 × 1000 / rate);
     - ``cpu_pct_total`` against ``cpu_pct_available`` (cores × 100): a total near the available
       leaves no headroom, queues grow and drops follow;
     - ``chain_cpu_ms_per_scan``: the CPU of the :data:`CHAIN` stages one scan passes through, each
-      divided by the cores it can use (:data:`ALL_CORES`, else one). Those stages run one after the
+      divided by the cores it can use (``cores``, by service, e.g. :func:`odometry_cores`; else one). Those stages run one after the
       other for a scan, so its scan→scores latency cannot be shorter in this run however the
       processes are scheduled: a latency target below it needs cheaper stages or faster cores.
       (Measured under this run's contention, which makes each stage's work somewhat dearer than alone.)
     """
     per_scan = {n: round(c / 100.0 * 1e3 / rate_hz, 2) for n, c in cpu_pct_mean.items() if c is not None}
-    chain = {n: per_scan[n] / (max(cpus, 1) if n in ALL_CORES else 1) for n in CHAIN if n in per_scan}
+    cores = cores or {}
+    chain = {n: per_scan[n] / max(1, min(int(cores.get(n, 1)), cpus)) for n in CHAIN if n in per_scan}
     total = sum(c for c in cpu_pct_mean.values() if c is not None)
     return {"cpu_ms_per_scan": per_scan, "cpu_pct_total": round(total, 1), "cpu_pct_available": 100 * cpus,
             "chain": [n for n in CHAIN if n in per_scan], "chain_cpu_ms_per_scan": round(sum(chain.values()), 1)}
@@ -262,7 +269,9 @@ def main(args: argparse.Namespace) -> int:
                        "rss_mb_max": max(rss) if rss else None, "samples": samples if args.soak else samples[::5]}
     unseen = scans_lost_before_odometry(scans_in, per_stage.get("lidar_odometry", {}).get("inputs", {}).get("scan"))
     lat = r.latency_by_stamp_ms.get(last, [])
-    cap = capacity({n: p["cpu_pct_mean"] for n, p in procs.items()}, args.rate, os.cpu_count() or 1)
+    cpus = os.cpu_count() or 1
+    cap = capacity({n: p["cpu_pct_mean"] for n, p in procs.items()}, args.rate, cpus,
+                   cores={"lidar_odometry": odometry_cores(options, cpus)})
     result = {
         "service_options": options, "rate_hz": args.rate, "camera_rate_hz": args.camera_rate or args.rate, "seconds": seconds, "recording": str(recording), "passes": r.play.passes,
         "services": r.services, "missing": r.missing,

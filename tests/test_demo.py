@@ -165,17 +165,21 @@ def test_pipeline_bench_retimes_frames_and_summarises_per_minute():
 
 
 def test_pipeline_bench_capacity_turns_cpu_percent_into_ms_per_scan_and_the_chain():
-    from deploy.bench_pipeline import CHAIN, capacity
+    from deploy.bench_pipeline import CHAIN, capacity, odometry_cores
 
     cpu = {"router": 0.2, "camera_calibration": 18.0, "lidar_odometry": 44.0, "fusion": 12.0, "map_keeper": 18.0,
            "grid_publisher": 36.0, "path_scorer": 5.0, "replay": None}
-    cap = capacity(cpu, rate_hz=10.0, cpus=2)
+    assert odometry_cores({}, 2) == 2 and odometry_cores({"lidar_odometry": {"max_num_threads": 1}}, 2) == 1
+    assert odometry_cores({"lidar_odometry": {"max_num_threads": 8}}, 2) == 2
+    cap = capacity(cpu, rate_hz=10.0, cpus=2, cores={"lidar_odometry": 2})
     assert cap["cpu_ms_per_scan"]["lidar_odometry"] == 44.0 and cap["cpu_ms_per_scan"]["grid_publisher"] == 36.0
     assert "replay" not in cap["cpu_ms_per_scan"]  # a process without samples
     assert cap["cpu_pct_total"] == 133.2 and cap["cpu_pct_available"] == 200
     # the odometry's KISS-ICP threads share its scan over both cores; the other stages are one core each
     assert cap["chain"] == list(CHAIN) and cap["chain_cpu_ms_per_scan"] == 44.0 / 2 + 12 + 18 + 36 + 5
-    at20 = capacity(cpu, rate_hz=20.0, cpus=2)  # the same CPU % at twice the rate: half the work per scan
+    one_thread = capacity(cpu, rate_hz=10.0, cpus=2)  # every stage on one core: the odometry's CPU counts whole
+    assert one_thread["chain_cpu_ms_per_scan"] == 44.0 + 12 + 18 + 36 + 5
+    at20 = capacity(cpu, rate_hz=20.0, cpus=2, cores={"lidar_odometry": 2})  # twice the rate: half the work per scan
     assert at20["cpu_ms_per_scan"]["fusion"] == 6.0 and at20["chain_cpu_ms_per_scan"] == cap["chain_cpu_ms_per_scan"] / 2
     part = capacity({"fusion": 10.0, "map_keeper": 20.0}, rate_hz=10.0, cpus=4)  # --services subset
     assert part["chain"] == ["fusion", "map_keeper"] and part["chain_cpu_ms_per_scan"] == 30.0
