@@ -4,8 +4,8 @@
 recording of the pipeline's outputs on it (``tta demo`` writes ``out/demo/outputs.mcap``). The last
 grid is aligned to the truth with the odometry pose at the grid's own stamp and judged as a planner
 would (:func:`deploy.metrics.grid_truth_scores`): obstacle precision / recall with 0.2 m tolerance,
-grass and bare ground called obstacles, ground_z error, on observed cells within 15 m of the robot;
-and where the scenario's walking pedestrian was 2 s or more before the grid's stamp, the fraction
+grass and bare ground called obstacles, ground_z error, on observed cells within 15 m of the robot,
+the scenario's walking pedestrian a true obstacle where it stands at the grid's stamp; and where the scenario's walking pedestrian was 2 s or more before the grid's stamp, the fraction
 of those cells still called obstacles (``trail_called_obstacle``: a map that never clears says ~1).
 """
 from __future__ import annotations
@@ -57,9 +57,11 @@ def score_grids(recording: Path, outputs: Path, robot: str = "r1", radius_m: flo
             return {"reason": "no pose at the grid's stamp"}
         at = poses.get(g.stamp_ns)
         xy = at.T_world_lidar[:2, 3] if at is not None else g.robot_xy_yaw[:2]
-        out = {**M.grid_truth_scores(g, truth, T, np.asarray(xy), radius_m, tol_m), "grid_seq": g.seq}
+        stamp_s = (g.stamp_ns - start_ns) * 1e-9
+        out = {**M.grid_truth_scores(g, truth, T, np.asarray(xy), radius_m, tol_m, movers=movers, stamp_s=stamp_s),
+               "grid_seq": g.seq}
         if movers:
-            out.update(M.trail_scores(g, T, movers, (g.stamp_ns - start_ns) * 1e-9))
+            out.update(M.trail_scores(g, T, movers, stamp_s))
         return out
 
     out = {"last": one(grids[-1]), "grids": len(grids)}

@@ -222,7 +222,8 @@ def _disc(radius_cells: int) -> np.ndarray:
 
 def grid_truth_scores(grid: Grid, truth: Grid, T_truth_est: np.ndarray, robot_xy_est: np.ndarray,
                       radius_m: float = 15.0, tol_m: float = 0.2,
-                      plant_class_ids: Sequence[int] | None = None) -> dict:
+                      plant_class_ids: Sequence[int] | None = None,
+                      movers: Sequence[dict] = (), stamp_s: float | None = None, behind_s: float = 2.0) -> dict:
     """How a planner would judge ``grid`` against the scenario's ``truth`` grid (both ``Grid`` frames).
 
     Cells: the grid's observed cells (``known`` > 0.5) within ``radius_m`` of ``robot_xy_est``
@@ -238,6 +239,13 @@ def grid_truth_scores(grid: Grid, truth: Grid, T_truth_est: np.ndarray, robot_xy
       fraction called obstacles; ``bare_ground_called_obstacle``: the same for cells with no object
       at all (truth ``class`` −1).
     - ``ground_z_mae_m``: mean |ground_z − true ground_z| (m) over the observed cells with a ground.
+
+    The truth grid is static; the scenario's ``movers`` (a walking pedestrian) are in none of its
+    cells. With ``movers`` and ``stamp_s`` (the grid's stamp, s since the recording's start), a mover
+    is a true obstacle where it stands at ``stamp_s`` (its ``radius_m`` around its position over the
+    last LiDAR sweep, 0.1 s), and the cells it crossed in the ``behind_s`` before are left out of
+    precision and of the grass / bare-ground fractions (a trail younger than ``behind_s`` may still
+    be in the map: :func:`trail_scores` judges the older trail). ``mover_cells``: the cells it stands on.
     """
     from scipy.ndimage import binary_dilation
 
@@ -265,18 +273,25 @@ def grid_truth_scores(grid: Grid, truth: Grid, T_truth_est: np.ndarray, robot_xy
     t_near_obst = binary_dilation(t_obst_grid, _disc(max(1, int(round(tol_m / tr)))))
     pred = (est >= OBSTACLE_KG_M2) & obs
     pred_near = binary_dilation(pred, _disc(max(1, int(round(tol_m / res)))))
-    t_obst = t_obst_grid[Rc, Cc] & obs
+    mover_now = np.zeros(est.shape, bool)
+    mover_recent = np.zeros(est.shape, bool)
+    if movers and stamp_s is not None:
+        mover_now = _mover_cells(P, movers, stamp_s - 0.1, stamp_s)
+        mover_recent = _mover_cells(P, movers, stamp_s - behind_s, stamp_s) & ~mover_now
+    t_near = t_near_obst[Rc, Cc] | binary_dilation(mover_now, _disc(max(1, int(round(tol_m / res)))))
+    t_obst = (t_obst_grid[Rc, Cc] | mover_now) & obs
     t_cls = truth.layers["class"][Rc, Cc] if "class" in truth.layers else np.full(est.shape, np.nan)
-    plants = np.isin(t_cls, list(plant_class_ids)) & obs & ~t_near_obst[Rc, Cc]
-    bare = (t_cls == -1) & obs & ~t_near_obst[Rc, Cc]
+    plants = np.isin(t_cls, list(plant_class_ids)) & obs & ~t_near & ~mover_recent
+    bare = (t_cls == -1) & obs & ~t_near & ~mover_recent
 
     def frac(num: np.ndarray, den: np.ndarray) -> float | None:
         n = int(den.sum())
         return round(float((num & den).sum()) / n, 4) if n else None
 
     out = {"cells": int(obs.sum()), "radius_m": radius_m, "tol_m": tol_m,
-           "obstacle_precision": frac(t_near_obst[Rc, Cc], pred), "obstacle_recall": frac(pred_near, t_obst),
+           "obstacle_precision": frac(t_near, pred & ~mover_recent), "obstacle_recall": frac(pred_near, t_obst),
            "obstacle_cells": int(pred.sum()), "true_obstacle_cells": int(t_obst.sum()),
+           "mover_cells": int((mover_now & obs).sum()),
            "grass_called_obstacle": frac(pred, plants), "grass_cells": int(plants.sum()),
            "bare_ground_called_obstacle": frac(pred, bare), "bare_ground_cells": int(bare.sum())}
     if gz is not None and "ground_z" in truth.layers:
@@ -301,21 +316,25 @@ def trail_scores(grid: Grid, T_truth_est: np.ndarray, movers: Sequence[dict], st
     est = grid.layers["density_kg_m2"]
     _, _, P = cell_centres(grid, T_truth_est)
     known = grid.layers.get("known")
-    past_cells = np.zeros(est.shape, bool)
-    recent_cells = np.zeros(est.shape, bool)
-    for m in movers:
-        start, v = np.asarray(m["start_xy"], float), np.asarray(m["velocity_m_s"], float)
-        t0, t1, r = float(m["t0_s"]), float(m["t1_s"]), float(m.get("radius_m", 0.35))
-
-        def at(t, start=start, v=v, t0=t0, t1=t1):
-            return start + np.clip(t - t0, 0.0, t1 - t0)[:, None] * v
-
-        t_past = np.arange(0.0, max(stamp_s - behind_s, 0.0) + 1e-9, step_s)
-        t_recent = np.arange(max(stamp_s - behind_s, 0.0), stamp_s + step_s, step_s)
-        for ts, out in ((t_past, past_cells), (t_recent, recent_cells)):
-            for xy in at(ts) if len(ts) else []:
-                out |= (P[..., 0] - xy[0]) ** 2 + (P[..., 1] - xy[1]) ** 2 <= r * r
+    past_cells = _mover_cells(P, movers, 0.0, max(stamp_s - behind_s, 0.0), step_s)
+    recent_cells = _mover_cells(P, movers, max(stamp_s - behind_s, 0.0), stamp_s, step_s)
     trail = past_cells & ~recent_cells & (known > 0.5 if known is not None else True)
     n = int(trail.sum())
     return {"trail_cells": n, "behind_s": behind_s,
             "trail_called_obstacle": round(float((est[trail] >= OBSTACLE_KG_M2).mean()), 4) if n else None}
+
+
+def _mover_cells(P: np.ndarray, movers: Sequence[dict], t_lo_s: float, t_hi_s: float, step_s: float = 0.05) -> np.ndarray:
+    """(rows, cols) mask of the cell centres ``P`` (rows, cols, 3; truth frame, metres) within each
+    mover's ``radius_m`` of where it was between ``t_lo_s`` and ``t_hi_s`` (s since the recording's
+    start, both included; sampled every ``step_s``). ``movers``: the scene description's list
+    (``replay.sim.scene.Walk.describe``: stands at ``start_xy`` until ``t0_s``, walks at
+    ``velocity_m_s`` until ``t1_s``)."""
+    out = np.zeros(P.shape[:2], bool)
+    ts = np.arange(t_lo_s, t_hi_s + 1e-9, step_s) if t_hi_s >= t_lo_s else np.zeros(0)
+    for m in movers:
+        start, v = np.asarray(m["start_xy"], float), np.asarray(m["velocity_m_s"], float)
+        t0, t1, r = float(m["t0_s"]), float(m["t1_s"]), float(m.get("radius_m", 0.35))
+        for xy in start + np.clip(ts - t0, 0.0, t1 - t0)[:, None] * v:
+            out |= (P[..., 0] - xy[0]) ** 2 + (P[..., 1] - xy[1]) ** 2 <= r * r
+    return out

@@ -150,6 +150,46 @@ def test_grid_error_compares_observed_cells_at_their_world_position():
     assert grid_error(grid((-6.5, 4.5), est_rot, known_rot), grid((0.0, 0.0), truth))["cells"] == 0  # unaligned: off the field
 
 
+def test_grid_truth_counts_a_walker_where_it_stands_and_forgives_its_recent_trail():
+    import numpy as np
+
+    from common.frames import Grid
+    from deploy.metrics import grid_truth_scores, trail_scores
+
+    def grid(dens, known, cls=None):
+        layers = {"density_kg_m2": dens.astype(np.float32), "known": known.astype(np.float32)}
+        if cls is not None:
+            layers["class"] = cls.astype(np.float32)
+        return Grid(robot="r1", seq=0, stamp_ns=0, frame_id="world", origin_xy=np.zeros(2),
+                    resolution_m=0.1, layers=layers, robot_xy_yaw=np.zeros(3))
+
+    truth = np.zeros((60, 60))
+    truth[5:8, 5:8] = 2400.0  # a static post at x, y in [0.5, 0.8)
+    cls = np.full((60, 60), -1.0)  # bare ground elsewhere
+    est = np.full((60, 60), 250.0)
+    est[5:8, 5:8] = 2400.0
+    # a walker along +x at y 4.0 m, 1 m/s from x 1.0 at t 0: at t 3 s it stands at x 4.0
+    walker = [{"start_xy": [1.0, 4.0], "velocity_m_s": [1.0, 0.0], "t0_s": 0.0, "t1_s": 10.0, "radius_m": 0.3}]
+    est[37:42, 37:42] = 2400.0  # where it stands now
+    est[37:42, 28:31] = 2400.0  # 1 m behind it (1 s ago): allowed to linger
+    est[37:42, 13:16] = 2400.0  # 2.5 m behind (2.5 s ago): a trail
+    g, t = grid(est, np.ones((60, 60))), grid(truth, np.ones((60, 60)), cls)
+    T = np.eye(4)
+    static = grid_truth_scores(g, t, T, np.zeros(2), radius_m=15.0, tol_m=0.1)
+    moving = grid_truth_scores(g, t, T, np.zeros(2), radius_m=15.0, tol_m=0.1, movers=walker, stamp_s=3.0)
+    assert static["obstacle_precision"] < 0.3 and static["bare_ground_called_obstacle"] > 0
+    assert moving["mover_cells"] > 0 and moving["obstacle_recall"] == 1.0
+    # the post and the walker now are right; the 1 s old trail is left out; the 2.5 s old one is wrong
+    n_trail = 5 * 3
+    assert moving["obstacle_precision"] == round((9 + 25) / (9 + 25 + n_trail), 4)
+    assert moving["bare_ground_called_obstacle"] == round(n_trail / moving["bare_ground_cells"], 4)
+    assert trail_scores(g, T, walker, 3.0)["trail_called_obstacle"] > 0
+    # a walker nowhere near the grid changes nothing
+    far = [{**walker[0], "start_xy": [100.0, 100.0]}]
+    assert grid_truth_scores(g, t, T, np.zeros(2), 15.0, 0.1, movers=far, stamp_s=3.0)["obstacle_precision"] \
+        == static["obstacle_precision"]
+
+
 def test_pipeline_bench_retimes_frames_and_summarises_per_minute():
     import numpy as np
     from test_runtime import scan
