@@ -181,13 +181,14 @@ def test_view_advertises_foxglove_schemas_and_streams_decodable_messages_of_a_re
 
 def test_a_client_that_never_reads_does_not_stop_the_others_or_the_replay(spawn, session, tmp_path):
     """Big clouds replayed as fast as Zenoh takes them, one viewer stalled after subscribing: the
-    replay ends, the reading viewer still gets the newest cloud, the view counts what it missed."""
+    replay ends, the reading viewer still gets the newest cloud, the view counts what it missed and
+    converts no more than ``--max-rate`` allows."""
     from replay.player import play
 
     n = 40
     rec = write_recording(tmp_path / "big.mcap", n, n_points=40000)
     port = free_port()
-    view = _start_view(spawn, port, "--backlog", "8")
+    view = _start_view(spawn, port, "--backlog", "8", "--max-rate", "0.2")  # a conversion every 5 s at most
     stalled, reader = FoxgloveClient(f"ws://127.0.0.1:{port}"), FoxgloveClient(f"ws://127.0.0.1:{port}")
     try:
         for c in (stalled, reader):
@@ -217,6 +218,7 @@ def test_a_client_that_never_reads_does_not_stop_the_others_or_the_replay(spawn,
                                  30), (reader.received.get("/status", [])[-1:], view.log())
         c = reader.received["/status"][-1]["view"]["fusion_cloud"]
         assert 1 <= c["received"] and c["received"] + c["missed"] <= n, c
+        assert c["received"] <= n // 2, c  # --max-rate: the newest frame every 5 s, not every frame
         assert view.alive()
     finally:
         stalled.close()

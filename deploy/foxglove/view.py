@@ -13,7 +13,10 @@ Latest-only toward the viewer, so a slow or stalled viewer never slows the pipel
   frame is being converted, newer ones replace each other; the ones replaced are counted
   (``missed``, from seq gaps) per topic and shown on /status under ``view``;
 - a frame whose Foxglove channels lost their last client meanwhile is not converted (``idle``);
-- toward each client the SDK keeps at most ``--backlog`` messages and drops the oldest.
+- toward each client the SDK keeps at most ``--backlog`` messages and drops the oldest;
+- a key is converted at most ``--max-rate`` times a second (5 Hz: a display needs no more), the newest
+  frame each time, and the view runs at a lower CPU priority (``--nice`` 10): on the vehicle's own
+  cores the pipeline's stages are scheduled first and the view takes what is left.
 
 From another computer: run ``tta view`` there with the viewer's credentials from ``tta certs``
 (``--zenoh-config certs/zenoh/viewer-tls.json5 --connect tls/VEHICLE:7447``); the router lets that
@@ -24,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import signal
 import threading
 import time
@@ -39,6 +43,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--status-period", type=float, default=1.0, metavar="S", help="query the services' status every S s")
     p.add_argument("--backlog", type=int, default=32, metavar="N",
                    help="messages the server buffers per client before dropping the oldest (default 32)")
+    p.add_argument("--max-rate", type=float, default=5.0, metavar="HZ",
+                   help="convert at most HZ frames per second per key, the newest each time (0: every frame; default 5)")
+    p.add_argument("--nice", type=int, default=10, metavar="N",
+                   help="lower the view's CPU priority by N (default 10), so on the vehicle's own cores the pipeline "
+                        "comes first; 0 keeps it")
     p.add_argument("--lidar-mount", default="0,0,0", metavar="X,Y,Z[,R,P,Y]",
                    help="T_base_lidar: the LiDAR on the robot base, metres and degrees (default: base = LiDAR)")
 
@@ -46,8 +55,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 @dataclass
 class TopicCounters:
     """Per tta topic: ``received`` frames taken from the ring, ``published`` Foxglove messages
-    logged, ``missed`` frames that never reached the view (replaced in the ring while it was busy,
-    or lost in transport: seq gaps), ``idle`` frames not converted because no client subscribed,
+    logged, ``missed`` frames that never reached the view (replaced in the ring while it was busy or
+    waiting out ``--max-rate``, or lost in transport: seq gaps), ``idle`` frames not converted because
+    no client subscribed,
     ``rejected`` frames that did not decode."""
 
     received: int = 0
@@ -65,13 +75,14 @@ class View:
     across a network; :meth:`stop` undeclares everything (the caller closes the session)."""
 
     def __init__(self, session, keys, channels: dict, T_base_lidar=None, status_period_s: float = 1.0,
-                 sync_period_s: float = 0.2):
+                 sync_period_s: float = 0.2, max_rate_hz: float = 0.0):
         from deploy.foxglove.translate import SOURCES, Translator
 
         self.session, self.keys, self.channels = session, keys, channels
         self.translator = Translator(T_base_lidar)
         self.status_period_s = float(status_period_s)
         self.sync_period_s = float(sync_period_s)
+        self.min_period_s = 1.0 / max_rate_hz if max_rate_hz > 0 else 0.0  # per key, between conversions
         self.counters = {t: TopicCounters() for t in SOURCES}
         self.lock = threading.Lock()  # the translator's state and the counters, across the topic threads
         self.stopping = threading.Event()
@@ -140,7 +151,11 @@ class View:
         from deploy.foxglove.translate import MODELS
 
         c = self.counters[topic]
+        next_at = 0.0
         while not self.stopping.is_set():
+            wait = next_at - time.monotonic()
+            if wait > 0 and self.stopping.wait(wait):  # the ring keeps the newest frame meanwhile
+                return
             try:
                 sample = sub.handler.recv()
             except Exception:  # undeclared: the view is stopping
@@ -180,6 +195,7 @@ class View:
                     self.channels[fx_topic].log(msg)
                 with self.lock:
                     c.published += len(msgs)
+                next_at = time.monotonic() + self.min_period_s
             except Exception as e:  # a frame the conversion cannot draw: say so, keep going
                 with self.lock:
                     c.rejected += 1
@@ -233,6 +249,12 @@ def main(args: argparse.Namespace) -> int:
         raise ValueError(f"--port {args.port}: expected 0..65535")
     if args.backlog < 1:
         raise ValueError(f"--backlog {args.backlog}: expected at least 1")
+    if args.max_rate < 0:
+        raise ValueError(f"--max-rate {args.max_rate}: expected 0 (every frame) or a rate in Hz")
+    if args.nice < 0:
+        raise ValueError(f"--nice {args.nice}: expected 0 or more (the view never raises its priority)")
+    if args.nice:
+        os.nice(args.nice)  # before any thread: they inherit it
     T_base_lidar = parse_mount(args.lidar_mount)
     cfg = config_from_args(args)
     keys = Keys(cfg.robot)
@@ -249,7 +271,7 @@ def main(args: argparse.Namespace) -> int:
     session = open_session(cfg.zenoh)
     view = None
     try:
-        view = View(session, keys, channels, T_base_lidar, args.status_period).start()
+        view = View(session, keys, channels, T_base_lidar, args.status_period, max_rate_hz=args.max_rate).start()
         print(f"view listening ws://{args.host}:{server.port} robot={cfg.robot} subprotocol=foxglove.sdk.v1 "
               f"channels={','.join(channels)}", flush=True)
         last = time.monotonic()
