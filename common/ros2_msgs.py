@@ -465,10 +465,26 @@ def twist_arrays(m: Any) -> dict[str, np.ndarray]:
 
 
 def imu_arrays(m: Any) -> dict[str, Any]:
-    """sensor_msgs/Imu -> orientation (x, y, z, w), angular velocity rad/s, linear acceleration m/s²."""
+    """sensor_msgs/Imu -> orientation (x, y, z, w), angular velocity rad/s, linear acceleration m/s².
+
+    A field whose covariance starts with −1 is one the IMU does not provide (sensor_msgs/Imu's
+    convention): it comes out all zero, which is what tta's ``ImuSample`` means by "not measured"
+    (a zero quaternion is no orientation, a zero rate vector no gyro, a zero acceleration no gravity
+    cue), whatever the driver left in the message (often the identity quaternion, which would
+    otherwise read as "level"). With none of the three provided the message says nothing."""
     o, g, a = m.orientation, m.angular_velocity, m.linear_acceleration
-    out = {"orientation_xyzw": np.array([o.x, o.y, o.z, o.w]), "gyro_rad_s": np.array([g.x, g.y, g.z]),
-           "accel_m_s2": np.array([a.x, a.y, a.z]), "frame_id": m.header.frame_id, "stamp_ns": stamp_ns(m.header)}
+    out = {"orientation_xyzw": np.array([o.x, o.y, o.z, o.w], np.float64),
+           "gyro_rad_s": np.array([g.x, g.y, g.z], np.float64),
+           "accel_m_s2": np.array([a.x, a.y, a.z], np.float64),
+           "frame_id": m.header.frame_id, "stamp_ns": stamp_ns(m.header)}
+    absent = [name for name, cov in (("orientation_xyzw", m.orientation_covariance),
+                                     ("gyro_rad_s", m.angular_velocity_covariance),
+                                     ("accel_m_s2", m.linear_acceleration_covariance))
+              if len(cov) and float(cov[0]) == -1.0]
+    if len(absent) == 3:
+        raise RosInputError("empty", "IMU message provides no orientation, rate or acceleration (covariances −1)")
+    for name in absent:
+        out[name] = np.zeros_like(out[name])
     if not (np.isfinite(out["gyro_rad_s"]).all() and np.isfinite(out["accel_m_s2"]).all()):
         raise RosInputError("non_finite", "IMU rates hold NaN or inf")
     return out

@@ -202,3 +202,28 @@ def test_pointcloud2_from_cdr_equals_rosbags_and_does_not_copy():
     for cut in (3, 20, 60, len(cdr) - 1):
         with pytest.raises(R.RosInputError):
             R.pointcloud2_from_cdr(cdr[:cut])
+
+
+def test_imu_fields_flagged_absent_come_out_zero_not_as_the_drivers_placeholders():
+    """sensor_msgs/Imu marks a field it does not provide with covariance[0] = −1; drivers often leave
+    the identity quaternion there, which would read as "level"."""
+    acc = R.msg("geometry_msgs/msg/Vector3", x=0.5, y=0.0, z=9.8)
+    rate = R.msg("geometry_msgs/msg/Vector3", x=0.0, y=0.0, z=0.3)
+    ident = R.msg("geometry_msgs/msg/Quaternion", x=0.0, y=0.0, z=0.0, w=1.0)
+    absent = np.array([-1.0] + [0.0] * 8)
+
+    def imu(o_cov, g_cov, a_cov):
+        m = R.msg(R.IMU, header=R.header(5, "imu_link"), orientation=ident, orientation_covariance=o_cov,
+                  angular_velocity=rate, angular_velocity_covariance=g_cov,
+                  linear_acceleration=acc, linear_acceleration_covariance=a_cov)
+        return R.imu_arrays(R.deserialize(R.serialize(m, R.IMU), R.IMU))
+
+    full = imu(np.zeros(9), np.zeros(9), np.zeros(9))
+    assert np.allclose(full["orientation_xyzw"], [0, 0, 0, 1]) and full["gyro_rad_s"][2] == pytest.approx(0.3)
+    no_orientation = imu(absent, np.zeros(9), np.zeros(9))
+    assert not no_orientation["orientation_xyzw"].any() and no_orientation["accel_m_s2"][2] == pytest.approx(9.8)
+    no_gyro = imu(np.zeros(9), absent, np.zeros(9))
+    assert not no_gyro["gyro_rad_s"].any() and no_gyro["orientation_xyzw"][3] == 1.0
+    assert not imu(np.zeros(9), np.zeros(9), absent)["accel_m_s2"].any()
+    with pytest.raises(R.RosInputError, match="provides no"):
+        imu(absent, absent, absent)

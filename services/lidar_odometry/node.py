@@ -195,7 +195,7 @@ class LidarOdometryService(Service):
                 self.R_base_imu = np.asarray(ex.T_robot_child[ex.child_frames.index(frame.imu_frame)], float)[:3, :3]
         self.imu.add(frame.stamp_ns, up)
         # rates into the LiDAR frame (a rotation of frames turns the rate vector); all three exactly 0 is
-        # sensor_msgs/Imu's "no angular velocity" (its covariance −1, which the bridge does not carry)
+        # sensor_msgs/Imu's "no angular velocity" (its covariance −1: the bridge zeroes such a field)
         if self.gyro is not None and np.any(np.asarray(frame.gyro_rad_s) != 0.0):
             self.gyro.add(frame.stamp_ns, self.T_lidar_base[:3, :3] @ (self.R_base_imu @ np.asarray(frame.gyro_rad_s)))
 
