@@ -59,6 +59,22 @@ def test_map_updates_queued_together_give_one_grid_with_the_newest_origin_and_a_
     assert len(pub.sent) == 2 and svc.deferred == 0  # a lone update: published when handled, no timer needed
 
 
+def test_map_updates_that_waited_past_the_lag_budget_are_applied_not_shed():
+    """A shed map update would be a seq gap in the replica and cost a whole-map resync; the stage
+    over its budget folds them into one build instead."""
+    svc, r, pub = _runner(max_hz=1e6, max_lag_ms=1.0)
+    ground, _, _ = sloped_ground(-4, 4, -4, 4)
+    r.inbox.push("odom_pose", encode(_pose(0.0, 0)), 1)
+    for k, part in enumerate(np.array_split(ground, 4)):
+        r.inbox.push("map_update", encode(update(part, 0.0, seq=k)), 100 + k)
+    time.sleep(0.05)  # every update has now waited 50 times the budget
+    _drain(r)
+    c = svc.counters.per_input["map_update"]
+    assert c.shed == 0 and svc.resyncs == 0 and svc.resync_failed == 0
+    assert len(pub.sent) == 1 and svc.builds == 1 and svc.coalesced == 3
+    assert decode(pub.sent[0][0], Grid).layers["known"].sum() > 0.9 * 80 * 80
+
+
 def test_the_rate_limit_holds_a_grid_back_for_the_timer_and_a_pose_only_change_waits_for_it():
     svc, r, pub = _runner(max_hz=10.0, pose_wait_s=0.1)
     ground, _, _ = sloped_ground(-4, 4, -4, 4)

@@ -1,7 +1,8 @@
 """``tta run grid_publisher``: map/update + odom/pose → grid (robot-centred layers), plus the grid
 queryable.
 
-Inputs: ``map_update`` (lossless FIFO; each MapUpdate is applied to the local voxel copy),
+Inputs: ``map_update`` (lossless FIFO, never shed over ``max_lag_ms``: each MapUpdate is applied to
+the local voxel copy, and a missing one would mean reloading the whole map),
 ``odom_pose`` (latest; the grid is centred on it — without one, on the last MapUpdate's
 ``T_world_lidar``). Publishing is event-driven: once a MapUpdate is applied and no other one is
 waiting in the input queue, the grid is built (incrementally, ``grid.py``) and published at once,
@@ -108,7 +109,11 @@ class GridPublisher(Service):
         self.prune_every_s = o.prune_every_s
         self._last_prune_ns: int | None = None
         self.pruned = 0
-        self.inputs = {"map_update": Input("map_update", MapUpdate, mode="fifo", depth=o.depth),
+        # map updates are never shed over the lag budget: each is a delta of the replica, a shed one is
+        # a seq gap and a gap costs a whole-map resync (422 k voxels in the 10 Hz bench: 7 of them in
+        # 30 s under load made the stage fall further behind); applying them is cheap, and the
+        # expensive build already folds every update that waited into one (``_map_updates_waiting``)
+        self.inputs = {"map_update": Input("map_update", MapUpdate, mode="fifo", depth=o.depth, max_lag_ms=0),
                        "odom_pose": Input("odom_pose", Pose, mode="latest")}
         self.outputs = {"grid": Output("grid")}
         self.queryables = {"grid": "grid"}
