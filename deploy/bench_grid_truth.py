@@ -4,9 +4,11 @@
 recording of the pipeline's outputs on it (``tta demo`` writes ``out/demo/outputs.mcap``). The last
 grid is aligned to the truth with the odometry pose at the grid's own stamp and judged as a planner
 would (:func:`deploy.metrics.grid_truth_scores`): obstacle precision / recall with 0.2 m tolerance,
-grass and bare ground called obstacles, ground_z error, on observed cells within 15 m of the robot,
-the scenario's walking pedestrian a true obstacle where it stands at the grid's stamp; and where the scenario's walking pedestrian was 2 s or more before the grid's stamp, the fraction
-of those cells still called obstacles (``trail_called_obstacle``: a map that never clears says ~1).
+grass and bare ground called obstacles, ground_z error, on observed cells within 15 m of the robot.
+The scenario's walking pedestrian is judged apart: where it stands at the grid's stamp
+(``mover_called_obstacle``; its last 2 s are left out of the other scores), and where it was 2 s or
+more before, the fraction of those cells still called obstacles (``trail_called_obstacle``: a map
+that never clears says ~1).
 """
 from __future__ import annotations
 
@@ -81,7 +83,8 @@ def main(args: argparse.Namespace) -> int:
     res = score_grids(Path(args.recording), Path(args.outputs), args.robot or "r1", args.radius, args.tol, args.all_grids)
     last = res.get("last", res)
     for key in ("cells", "obstacle_precision", "obstacle_recall", "grass_called_obstacle", "bare_ground_called_obstacle",
-                "ground_z_mae_m", "grass_density_median_kg_m2", "classified_fraction", "trail_cells", "trail_called_obstacle",
+                "ground_z_mae_m", "grass_density_median_kg_m2", "classified_fraction", "mover_cells", "mover_called_obstacle",
+                "trail_cells", "trail_called_obstacle",
                 "reason"):
         if key in last:
             print(f"{key:30s} {last[key]}")

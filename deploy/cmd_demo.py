@@ -217,7 +217,8 @@ def summary_lines(metrics: dict, pictures: dict) -> list[str]:
         lines.append(f"  grid vs truth (15 m): obstacle precision={gt.get('obstacle_precision')} recall={gt.get('obstacle_recall')}"
                      f" grass called obstacle={gt.get('grass_called_obstacle')} bare ground={gt.get('bare_ground_called_obstacle')}"
                      f" ground_z MAE={gt.get('ground_z_mae_m')} m"
-                     + (f" walker trail={gt.get('trail_called_obstacle')}" if "trail_called_obstacle" in gt else ""))
+                     + (f" walker trail={gt.get('trail_called_obstacle')}" if "trail_called_obstacle" in gt else "")
+                     + (f" walker where it stands={gt.get('mover_called_obstacle')}" if "mover_called_obstacle" in gt else ""))
     if paths.get("alphas"):
         lines.append(f"  paths: chosen={paths['chosen']} alpha={paths['chosen_alpha']} of "
                      f"{len(paths['alphas'])} candidates (alpha {min(paths['alphas']):.2f}..{max(paths['alphas']):.2f})")

@@ -241,11 +241,13 @@ def grid_truth_scores(grid: Grid, truth: Grid, T_truth_est: np.ndarray, robot_xy
     - ``ground_z_mae_m``: mean |ground_z − true ground_z| (m) over the observed cells with a ground.
 
     The truth grid is static; the scenario's ``movers`` (a walking pedestrian) are in none of its
-    cells. With ``movers`` and ``stamp_s`` (the grid's stamp, s since the recording's start), a mover
-    is a true obstacle where it stands at ``stamp_s`` (its ``radius_m`` around its position over the
-    last LiDAR sweep, 0.1 s), and the cells it crossed in the ``behind_s`` before are left out of
-    precision and of the grass / bare-ground fractions (a trail younger than ``behind_s`` may still
-    be in the map: :func:`trail_scores` judges the older trail). ``mover_cells``: the cells it stands on.
+    cells. With ``movers`` and ``stamp_s`` (the grid's stamp, s since the recording's start), the
+    cells a mover covers (its ``radius_m``) from ``behind_s`` before ``stamp_s`` until then are left
+    out of precision and of the grass / bare-ground fractions (where it stands it is an obstacle, and
+    a trail younger than ``behind_s`` may still be in the map: :func:`trail_scores` judges the older
+    trail), and it is judged apart: ``mover_cells``, the observed cells it covers over the last LiDAR
+    sweep (0.1 s), and ``mover_called_obstacle``, the fraction of those with a cell called obstacle
+    within ``tol_m`` (a person the grid does not call an obstacle where it stands).
     """
     from scipy.ndimage import binary_dilation
 
@@ -274,26 +276,28 @@ def grid_truth_scores(grid: Grid, truth: Grid, T_truth_est: np.ndarray, robot_xy
     pred = (est >= OBSTACLE_KG_M2) & obs
     pred_near = binary_dilation(pred, _disc(max(1, int(round(tol_m / res)))))
     mover_now = np.zeros(est.shape, bool)
-    mover_recent = np.zeros(est.shape, bool)
+    mover_zone = np.zeros(est.shape, bool)  # where a mover is or was in the last behind_s, with the tolerance
     if movers and stamp_s is not None:
-        mover_now = _mover_cells(P, movers, stamp_s - 0.1, stamp_s)
-        mover_recent = _mover_cells(P, movers, stamp_s - behind_s, stamp_s) & ~mover_now
-    t_near = t_near_obst[Rc, Cc] | binary_dilation(mover_now, _disc(max(1, int(round(tol_m / res)))))
-    t_obst = (t_obst_grid[Rc, Cc] | mover_now) & obs
+        mover_now = _mover_cells(P, movers, stamp_s - 0.1, stamp_s) & obs
+        mover_zone = binary_dilation(_mover_cells(P, movers, stamp_s - behind_s, stamp_s),
+                                     _disc(max(1, int(round(tol_m / res)))))
+    t_obst = t_obst_grid[Rc, Cc] & obs
     t_cls = truth.layers["class"][Rc, Cc] if "class" in truth.layers else np.full(est.shape, np.nan)
-    plants = np.isin(t_cls, list(plant_class_ids)) & obs & ~t_near & ~mover_recent
-    bare = (t_cls == -1) & obs & ~t_near & ~mover_recent
+    plants = np.isin(t_cls, list(plant_class_ids)) & obs & ~t_near_obst[Rc, Cc] & ~mover_zone
+    bare = (t_cls == -1) & obs & ~t_near_obst[Rc, Cc] & ~mover_zone
 
     def frac(num: np.ndarray, den: np.ndarray) -> float | None:
         n = int(den.sum())
         return round(float((num & den).sum()) / n, 4) if n else None
 
     out = {"cells": int(obs.sum()), "radius_m": radius_m, "tol_m": tol_m,
-           "obstacle_precision": frac(t_near, pred & ~mover_recent), "obstacle_recall": frac(pred_near, t_obst),
+           "obstacle_precision": frac(t_near_obst[Rc, Cc], pred & ~mover_zone), "obstacle_recall": frac(pred_near, t_obst),
            "obstacle_cells": int(pred.sum()), "true_obstacle_cells": int(t_obst.sum()),
-           "mover_cells": int((mover_now & obs).sum()),
            "grass_called_obstacle": frac(pred, plants), "grass_cells": int(plants.sum()),
            "bare_ground_called_obstacle": frac(pred, bare), "bare_ground_cells": int(bare.sum())}
+    if movers and stamp_s is not None:
+        out["mover_cells"] = int(mover_now.sum())
+        out["mover_called_obstacle"] = frac(pred_near, mover_now)
     if gz is not None and "ground_z" in truth.layers:
         g_ok = obs & np.isfinite(gz)
         if g_ok.any():

@@ -150,7 +150,7 @@ def test_grid_error_compares_observed_cells_at_their_world_position():
     assert grid_error(grid((-6.5, 4.5), est_rot, known_rot), grid((0.0, 0.0), truth))["cells"] == 0  # unaligned: off the field
 
 
-def test_grid_truth_counts_a_walker_where_it_stands_and_forgives_its_recent_trail():
+def test_grid_truth_judges_a_walker_apart_and_forgives_its_recent_trail():
     import numpy as np
 
     from common.frames import Grid
@@ -170,24 +170,26 @@ def test_grid_truth_counts_a_walker_where_it_stands_and_forgives_its_recent_trai
     est[5:8, 5:8] = 2400.0
     # a walker along +x at y 4.0 m, 1 m/s from x 1.0 at t 0: at t 3 s it stands at x 4.0
     walker = [{"start_xy": [1.0, 4.0], "velocity_m_s": [1.0, 0.0], "t0_s": 0.0, "t1_s": 10.0, "radius_m": 0.3}]
-    est[37:42, 37:42] = 2400.0  # where it stands now
     est[37:42, 28:31] = 2400.0  # 1 m behind it (1 s ago): allowed to linger
     est[37:42, 13:16] = 2400.0  # 2.5 m behind (2.5 s ago): a trail
     g, t = grid(est, np.ones((60, 60))), grid(truth, np.ones((60, 60)), cls)
     T = np.eye(4)
     static = grid_truth_scores(g, t, T, np.zeros(2), radius_m=15.0, tol_m=0.1)
     moving = grid_truth_scores(g, t, T, np.zeros(2), radius_m=15.0, tol_m=0.1, movers=walker, stamp_s=3.0)
-    assert static["obstacle_precision"] < 0.3 and static["bare_ground_called_obstacle"] > 0
-    assert moving["mover_cells"] > 0 and moving["obstacle_recall"] == 1.0
-    # the post and the walker now are right; the 1 s old trail is left out; the 2.5 s old one is wrong
-    n_trail = 5 * 3
-    assert moving["obstacle_precision"] == round((9 + 25) / (9 + 25 + n_trail), 4)
-    assert moving["bare_ground_called_obstacle"] == round(n_trail / moving["bare_ground_cells"], 4)
+    assert "mover_cells" not in static and static["obstacle_precision"] == round(9 / (9 + 15 + 15), 4)
+    # the post is right, the 1 s old trail is left out, the 2.5 s old one is wrong; the walker itself
+    # is not an obstacle in this grid, which its own score says (and static recall does not hide)
+    assert moving["obstacle_precision"] == round(9 / (9 + 15), 4) and moving["obstacle_recall"] == 1.0
+    assert moving["bare_ground_called_obstacle"] == round(15 / moving["bare_ground_cells"], 4)
+    assert moving["mover_cells"] > 0 and moving["mover_called_obstacle"] == 0.0
+    est[37:42, 37:42] = 2400.0  # now the grid holds the walker where it stands
+    held = grid_truth_scores(grid(est, np.ones((60, 60))), t, T, np.zeros(2), 15.0, 0.1, movers=walker, stamp_s=3.0)
+    assert held["mover_called_obstacle"] == 1.0 and held["obstacle_precision"] == moving["obstacle_precision"]
     assert trail_scores(g, T, walker, 3.0)["trail_called_obstacle"] > 0
     # a walker nowhere near the grid changes nothing
     far = [{**walker[0], "start_xy": [100.0, 100.0]}]
-    assert grid_truth_scores(g, t, T, np.zeros(2), 15.0, 0.1, movers=far, stamp_s=3.0)["obstacle_precision"] \
-        == static["obstacle_precision"]
+    f = grid_truth_scores(g, t, T, np.zeros(2), 15.0, 0.1, movers=far, stamp_s=3.0)
+    assert f["obstacle_precision"] == static["obstacle_precision"] and f["mover_cells"] == 0 and f["mover_called_obstacle"] is None
 
 
 def test_pipeline_bench_retimes_frames_and_summarises_per_minute():
