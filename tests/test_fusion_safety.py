@@ -146,3 +146,33 @@ def test_sim_spectra_bench_scores_both_methods_on_the_scenarios_own_camera(tmp_p
     for m in ("ndvi_otsu", "safe"):
         assert 0.0 <= r[m]["f1"] <= 1.0 and "Grass" in r[m]["to_plants_by_class"]
     assert r["ndvi_otsu"]["to_plants_by_class"]["Grass"] > 0.5  # the scenario's lawn and grass are green
+
+
+def test_sky_unmixing_takes_most_of_an_added_sky_off_a_leaf_and_round_trips(tmp_path):
+    ds = build_muufl_set(4000, seed=3, split="test")
+    is_p = np.isin(np.asarray(ds.classes)[ds.labels], ["Grass", "Vegetation"])
+    leaf = ds.spectra[is_p & ~ds.mixed][:500]
+    wl = np.asarray((550.0, 590.0, 630.0, 670.0, 710.0, 750.0, 790.0, 830.0))
+    sky = (0.4 * (550.0 / wl) ** 4).astype(np.float32)
+    ndvi = FEATURE_NAMES.index("ndvi")
+    f_leaf, _ = features(leaf, (2, 3, 4), 0.3)
+    f_sky, _ = features(leaf + sky, (2, 3, 4), 0.3)
+    f_raw, _ = features(leaf + sky)
+    f_clean, _ = features(leaf)
+    # the sky flattens NDVI; unmixed, leaf + sky is much nearer the unmixed leaf than raw leaf + sky is to the leaf
+    err_unmixed = np.median(np.abs(f_sky[:, ndvi] - f_leaf[:, ndvi]))
+    err_raw = np.median(np.abs(f_raw[:, ndvi] - f_clean[:, ndvi]))
+    assert err_raw > 0.2 and err_unmixed < 0.6 * err_raw
+    # no sky powers: the plain features
+    assert np.array_equal(features(leaf, (), 0.3)[0], f_clean)
+    # a model with sky unmixing keeps it through its TOML
+    fit = build_safety_set(20000, seed=24, part="fit", edge_fraction=0.3)
+    is_pf = np.isin(np.asarray(fit.classes)[fit.labels], ["Grass", "Vegetation"])
+    m = SafetyModel.fit(fit.spectra, is_pf, fit.wavelengths_nm, false_plant_rate=0.02, mixed=fit.mixed, maxiter=40,
+                        max_train=8000, sky_powers=(2, 3, 4), sky_keep=0.3)
+    m.save(tmp_path / "sky.toml")
+    back = SafetyModel.load(tmp_path / "sky.toml")
+    assert back.sky_powers == (2.0, 3.0, 4.0) and back.sky_keep == 0.3
+    assert np.array_equal(back.margins(fit.spectra)[0], m.margins(fit.spectra)[0])
+    plain = SafetyModel(**{**m.__dict__, "sky_powers": ()})
+    assert not np.array_equal(plain.margins(fit.spectra)[0], m.margins(fit.spectra)[0])

@@ -48,6 +48,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="safety: share of Plants fitting points the open-set test may reject")
     p.add_argument("--k-plants", type=int, default=3, help="safety: Gaussian components of the Plants mixture")
     p.add_argument("--hidden", type=int, default=16, help="safety: hidden units of the discriminant")
+    p.add_argument("--sky-powers", default=None, metavar="P,P,...",
+                   help="safety: remove a sky component c·(550/λ)^p (p of these) from every spectrum before the "
+                        "features (default: none)")
+    p.add_argument("--sky-keep", type=float, default=0.3,
+                   help="safety: the plant part keeps at least this share of every band when the sky is removed")
 
 
 def parse_weights(items: list[str] | None) -> dict[str, float]:
@@ -98,7 +103,7 @@ def fit_file(data: str | Path, priors: str = "training", weights: dict[str, floa
 
 
 def fit_safety_file(data: str | Path, false_plant_rate: float = 0.01, open_quantile: float = 0.003,
-                    k_plants: int = 3, hidden: int = 16):
+                    k_plants: int = 3, hidden: int = 16, sky_powers=(), sky_keep: float = 0.3):
     from common.config import PLANTS
     from services.fusion.classes import now_utc
     from services.fusion.muufl_set import LabelledSet, camera_band_names, camera_bands
@@ -113,13 +118,16 @@ def fit_safety_file(data: str | Path, false_plant_rate: float = 0.01, open_quant
             "data_sha256": digest, "n_points": int(ds.labels.size),
             "set": {k: v for k, v in (ds.meta or {}).items() if not isinstance(v, dict)}}
     model = SafetyModel.fit(ds.spectra, is_p, ds.wavelengths_nm, k_plants=k_plants, open_quantile=open_quantile,
-                            false_plant_rate=false_plant_rate, hidden=hidden, mixed=ds.mixed, provenance=prov)
+                            false_plant_rate=false_plant_rate, hidden=hidden, mixed=ds.mixed, provenance=prov,
+                            sky_powers=sky_powers, sky_keep=sky_keep)
     return model, ds
 
 
 def main(args: argparse.Namespace) -> int:
     if args.kind == "safety":
-        model, ds = fit_safety_file(args.data, args.false_plant_rate, args.open_quantile, args.k_plants, args.hidden)
+        sky = tuple(float(v) for v in args.sky_powers.split(",")) if args.sky_powers else ()
+        model, ds = fit_safety_file(args.data, args.false_plant_rate, args.open_quantile, args.k_plants, args.hidden,
+                                    sky, args.sky_keep)
         model.save(args.out)
         print(f"fitted the safety model ({len(model.mu)} Plants components, {model.W1.shape[1]} hidden units; "
               f"tau_open {model.tau_open:.2f}, tau_lr {model.tau_lr:.2f} for a false-plant rate of "

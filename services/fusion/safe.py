@@ -46,12 +46,45 @@ EPS = np.float32(1e-4)
 FASTMATH = {"nsz", "arcp", "contract", "afn", "reassoc"}
 
 
+def sky_shapes(powers) -> np.ndarray:
+    """(P, 8) float32 sky components (550/λ)^p at :data:`FEATURE_BANDS_NM` (radiance over a white
+    reference: p = 4 a clear Rayleigh sky, p → 0 overcast); (0, 8) for no powers."""
+    wl = np.asarray(FEATURE_BANDS_NM, np.float64)
+    return np.ascontiguousarray([(550.0 / wl) ** float(p) for p in powers], np.float32).reshape(-1, 8)
+
+
 @numba.njit(cache=True, fastmath=FASTMATH, inline="always")
-def _feat_block(x, a, nb, f, ok):
-    """Features of rows a .. a+nb of x (N, 8) float32 into f (N_FEAT, BLOCK), ok (BLOCK,) as 0/1."""
+def _feat_block(x, a, nb, f, ok, S, keep):
+    """Features of rows a .. a+nb of x (N, 8) float32 into f (N_FEAT, BLOCK), ok (BLOCK,) as 0/1.
+
+    With sky components ``S`` (P, 8) (:func:`sky_shapes`; P = 0: none), each spectrum first loses the
+    most sky it can hold: per p, c_p = (1 − keep)·min_b x_b / S_pb (the plant part keeps at least
+    ``keep`` of every band, so it stays non-negative), and the p removing the most (c_p·Σ_b S_pb)
+    is subtracted."""
+    P = S.shape[0]
     for i in range(nb):
         b0, b1, b2, b3 = x[a + i, 0], x[a + i, 1], x[a + i, 2], x[a + i, 3]
         b4, b5, b6, b7 = x[a + i, 4], x[a + i, 5], x[a + i, 6], x[a + i, 7]
+        if P > 0:
+            best_e = np.float32(0.0)
+            bq = -1
+            bc = np.float32(0.0)
+            for q in range(P):
+                mn = min(b0 / S[q, 0], b1 / S[q, 1], b2 / S[q, 2], b3 / S[q, 3],
+                         b4 / S[q, 4], b5 / S[q, 5], b6 / S[q, 6], b7 / S[q, 7])
+                c = (np.float32(1.0) - keep) * mn
+                e = c * (S[q, 0] + S[q, 1] + S[q, 2] + S[q, 3] + S[q, 4] + S[q, 5] + S[q, 6] + S[q, 7])
+                if e > best_e:  # False for NaN: such a spectrum is left as it is
+                    best_e, bq, bc = e, q, c
+            if bq >= 0:
+                b0 -= bc * S[bq, 0]
+                b1 -= bc * S[bq, 1]
+                b2 -= bc * S[bq, 2]
+                b3 -= bc * S[bq, 3]
+                b4 -= bc * S[bq, 4]
+                b5 -= bc * S[bq, 5]
+                b6 -= bc * S[bq, 6]
+                b7 -= bc * S[bq, 7]
         s = b0 + b1 + b2 + b3 + b4 + b5 + b6 + b7
         good = (s > 8 * EPS) and (s < np.float32(1e30))  # False for NaN too
         inv = np.float32(1.0) / max(s, EPS)
@@ -78,7 +111,7 @@ def _feat_block(x, a, nb, f, ok):
 
 
 @numba.njit(cache=True, fastmath=FASTMATH)
-def _features(x):
+def _features(x, S, keep):
     n = x.shape[0]
     out = np.empty((n, N_FEAT), np.float32)
     ok = np.empty(n, np.bool_)
@@ -86,7 +119,7 @@ def _features(x):
     g = np.empty(BLOCK, np.float32)
     for a in range(0, n, BLOCK):
         nb = min(BLOCK, n - a)
-        _feat_block(x, a, nb, f, g)
+        _feat_block(x, a, nb, f, g, S, keep)
         for i in range(nb):
             for j in range(N_FEAT):
                 out[a + i, j] = f[j, i]
@@ -144,7 +177,8 @@ def _logit(f, nb, fmean, fscale, W1, b1, w2, c0, out, z, h):
 
 
 @numba.njit(cache=True, fastmath=FASTMATH)
-def _margins_range(x, lo, hi, mu, L, const, fmean, fscale, W1, b1, w2, c0, tau_open, tau_lr, out_m, out_sp, out_lr):
+def _margins_range(x, lo, hi, S, keep, mu, L, const, fmean, fscale, W1, b1, w2, c0, tau_open, tau_lr, out_m, out_sp,
+                   out_lr):
     K = mu.shape[0]
     f = np.empty((N_FEAT, BLOCK), np.float32)
     ok = np.empty(BLOCK, np.float32)
@@ -155,7 +189,7 @@ def _margins_range(x, lo, hi, mu, L, const, fmean, fscale, W1, b1, w2, c0, tau_o
     d = np.empty((N_FEAT, BLOCK), np.float32)
     for a in range(lo, hi, BLOCK):
         nb = min(BLOCK, hi - a)
-        _feat_block(x, a, nb, f, ok)
+        _feat_block(x, a, nb, f, ok, S, keep)
         _best_score(f, nb, mu, L, const, 0, K, sp, y, d, t)
         _logit(f, nb, fmean, fscale, W1, b1, w2, c0, lr, d, t)
         for i in range(nb):
@@ -166,7 +200,7 @@ def _margins_range(x, lo, hi, mu, L, const, fmean, fscale, W1, b1, w2, c0, tau_o
 
 
 @numba.njit(cache=True, fastmath=FASTMATH, parallel=True, nogil=True)
-def _margins(x, n_chunks, mu, L, const, fmean, fscale, W1, b1, w2, c0, tau_open, tau_lr, out_m, out_sp, out_lr):
+def _margins(x, n_chunks, S, keep, mu, L, const, fmean, fscale, W1, b1, w2, c0, tau_open, tau_lr, out_m, out_sp, out_lr):
     """:func:`_margins_range` over ``n_chunks`` contiguous chunks of whole blocks, one per thread."""
     n = x.shape[0]
     per = ((n + n_chunks - 1) // n_chunks + BLOCK - 1) // BLOCK * BLOCK
@@ -174,16 +208,17 @@ def _margins(x, n_chunks, mu, L, const, fmean, fscale, W1, b1, w2, c0, tau_open,
         lo = c * per
         hi = min(n, lo + per)
         if lo < hi:
-            _margins_range(x, lo, hi, mu, L, const, fmean, fscale, W1, b1, w2, c0, tau_open, tau_lr,
+            _margins_range(x, lo, hi, S, keep, mu, L, const, fmean, fscale, W1, b1, w2, c0, tau_open, tau_lr,
                            out_m, out_sp, out_lr)
 
 
-def features(spectra: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 8) band reflectance at :data:`FEATURE_BANDS_NM` → (N, 12) float32 features, ok (N,)."""
+def features(spectra: np.ndarray, sky_powers=(), sky_keep: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 8) band reflectance at :data:`FEATURE_BANDS_NM` → (N, 12) float32 features, ok (N,); with
+    ``sky_powers``, of the spectra with their sky part removed (:func:`_feat_block`)."""
     x = np.ascontiguousarray(spectra, np.float32)
     if x.ndim != 2 or x.shape[1] != 8:
         raise ValueError(f"safety features need (N, 8) spectra at {FEATURE_BANDS_NM} nm, got {x.shape}")
-    return _features(x)
+    return _features(x, sky_shapes(sky_powers), np.float32(sky_keep))
 
 
 @dataclass
@@ -205,6 +240,9 @@ class SafetyModel:
     wavelengths_nm: np.ndarray = field(default_factory=lambda: np.asarray(FEATURE_BANDS_NM))
     provenance: dict = field(default_factory=dict)
     name: str = "safety_open_set"
+    #: sky unmixing before the features (:func:`_feat_block`): powers p of (550/λ)^p; () = none
+    sky_powers: tuple = ()
+    sky_keep: float = 0.3
 
     def check_bands(self, wavelengths_nm: np.ndarray, tol_nm: float = 5.0) -> None:
         wl = np.asarray(wavelengths_nm, np.float64)
@@ -220,7 +258,8 @@ class SafetyModel:
         n = x.shape[0]
         m, sp, lr = np.empty(n, np.float32), np.empty(n, np.float32), np.empty(n, np.float32)
         chunks = 1 if n < 65536 else numba.get_num_threads()
-        _margins(x, chunks, self.mu, self.L, self.const, self.fmean, self.fscale, self.W1, self.b1, self.w2, np.float32(self.c0),
+        _margins(x, chunks, sky_shapes(self.sky_powers), np.float32(self.sky_keep), self.mu, self.L, self.const,
+                 self.fmean, self.fscale, self.W1, self.b1, self.w2, np.float32(self.c0),
                  np.float32(self.tau_open), np.float32(self.tau_lr), m, sp, lr)
         return m, sp, lr
 
@@ -251,20 +290,23 @@ class SafetyModel:
     def fit(cls, spectra: np.ndarray, is_plants: np.ndarray, wavelengths_nm: np.ndarray, k_plants: int = 3,
             open_quantile: float = 0.003, false_plant_rate: float = 0.01, other_weight: float = 1.0,
             l2: float = 1e-4, hidden: int = 16, maxiter: int = 300, max_train: int = 40000, shrinkage: float = 0.05, floor: float = 1e-4, seed: int = 0,
-            mixed: np.ndarray | None = None, provenance: dict | None = None) -> SafetyModel:
+            mixed: np.ndarray | None = None, provenance: dict | None = None, sky_powers=(),
+            sky_keep: float = 0.3) -> SafetyModel:
         """Fit on camera-band spectra (N, 8) with Plants truth ``is_plants``: ``k_plants`` k-means Gaussian
         components on the Plants points (covariances shrunk to their diagonal and floored) with
         ``tau_open`` = their ``open_quantile`` of score_P; a one-hidden-layer (ReLU) logistic discriminant Plants vs
         ¬Plants (¬Plants points weighted ``other_weight``: the asymmetric cost; L2 ``l2``); ``tau_lr``
         so that at most ``false_plant_rate`` of the pure ¬Plants points (not ``mixed``: a boundary pixel
-        half plant is no solid thing) pass both tests."""
+        half plant is no solid thing) pass both tests. ``sky_powers``: the features are those of the spectra
+        with their sky part removed (:func:`_feat_block`), in the fit and whenever the model is used."""
         from scipy.cluster.vq import kmeans2
         from scipy.optimize import minimize
 
         wl = np.asarray(wavelengths_nm, np.float64)
         if wl.shape != (8,) or np.max(np.abs(wl - np.asarray(FEATURE_BANDS_NM))) > 5.0:
             raise ValueError(f"safety model is defined on bands {FEATURE_BANDS_NM} nm, data has {wl.round().tolist()}")
-        feats, ok = features(spectra)
+        sky_powers = tuple(float(p) for p in sky_powers)
+        feats, ok = features(spectra, sky_powers, sky_keep)
         is_p = np.asarray(is_plants, bool)
         pure = np.ones(len(is_p), bool) if mixed is None else ~np.asarray(mixed, bool)
         if (is_p & ok).sum() < 8 * N_FEAT or (~is_p & ok).sum() < 8 * N_FEAT:
@@ -318,7 +360,7 @@ class SafetyModel:
         model = cls(np.asarray(mus, np.float32), np.ascontiguousarray(np.asarray(Ls, np.float32)),
                     np.asarray(consts, np.float32), fmean.astype(np.float32), fscale.astype(np.float32),
                     np.ascontiguousarray(W1, np.float32), b1.astype(np.float32), w2.astype(np.float32), float(c),
-                    0.0, 0.0, provenance=dict(provenance or {}))
+                    0.0, 0.0, provenance=dict(provenance or {}), sky_powers=sky_powers, sky_keep=float(sky_keep))
         _, sp, lr = model.margins(spectra)
         model.tau_open = float(np.quantile(sp[is_p & ok], open_quantile))
         neg = ~is_p & ok & pure
@@ -331,7 +373,7 @@ class SafetyModel:
         model.provenance.update({"open_quantile": open_quantile, "false_plant_rate": false_plant_rate,
                                  "other_weight": other_weight, "l2": l2, "hidden": hidden, "k_plants": k_plants, "shrinkage": shrinkage,
                                  "n_plants_points": int((is_p & ok).sum()), "n_other_points": int((~is_p & ok).sum()),
-                                 "optimizer": str(res.message)})
+                                 "optimizer": str(res.message), "sky_powers": list(sky_powers), "sky_keep": sky_keep})
         return model
 
     # -- TOML
@@ -342,7 +384,9 @@ class SafetyModel:
             return [float(x) for x in np.asarray(a, np.float64).reshape(-1)]
         d = {"model": {"kind": self.name, "version": 1, "features": list(FEATURE_NAMES),
                        "wavelengths_nm": fl(self.wavelengths_nm), "tau_open": float(self.tau_open),
-                       "tau_lr": float(self.tau_lr)},
+                       "tau_lr": float(self.tau_lr),
+                       **({"sky_powers": [float(p) for p in self.sky_powers], "sky_keep": float(self.sky_keep)}
+                          if self.sky_powers else {})},
              "discriminant": {"feature_mean": fl(self.fmean), "feature_scale": fl(self.fscale),
                               "W1": [fl(r) for r in self.W1], "b1": fl(self.b1), "w2": fl(self.w2),
                               "c0": float(self.c0)},
@@ -376,7 +420,9 @@ class SafetyModel:
             return cls(mu, L, np.asarray([c["const"] for c in comps], np.float32),
                        np.asarray(q["feature_mean"], np.float32), np.asarray(q["feature_scale"], np.float32), W1,
                        b1, w2, float(q["c0"]), float(m["tau_open"]), float(m["tau_lr"]),
-                       np.asarray(m["wavelengths_nm"], np.float64), dict(d.get("provenance", {})))
+                       np.asarray(m["wavelengths_nm"], np.float64), dict(d.get("provenance", {})),
+                       sky_powers=tuple(float(v) for v in m.get("sky_powers", ())),
+                       sky_keep=float(m.get("sky_keep", 0.3)))
         except KeyError as e:
             raise ValueError(f"{p}: missing key {e} in safety model") from None
 
