@@ -53,11 +53,17 @@ def sky_shapes(powers) -> np.ndarray:
     return np.ascontiguousarray([(550.0 / wl) ** float(p) for p in powers], np.float32).reshape(-1, 8)
 
 
+def _sky_table(powers) -> np.ndarray:
+    """(P, 17) float32 for the kernels: :func:`sky_shapes`, their reciprocals and their band sums."""
+    S = sky_shapes(powers).astype(np.float64)
+    return np.ascontiguousarray(np.c_[S, 1.0 / S, S.sum(axis=1)], np.float32).reshape(-1, 17)
+
+
 @numba.njit(cache=True, fastmath=FASTMATH, inline="always")
 def _feat_block(x, a, nb, f, ok, S, keep):
     """Features of rows a .. a+nb of x (N, 8) float32 into f (N_FEAT, BLOCK), ok (BLOCK,) as 0/1.
 
-    With sky components ``S`` (P, 8) (:func:`sky_shapes`; P = 0: none), each spectrum first loses the
+    With sky components ``S`` (P, 17) (:func:`_sky_table`; P = 0: none), each spectrum first loses the
     most sky it can hold: per p, c_p = (1 − keep)·min_b x_b / S_pb (the plant part keeps at least
     ``keep`` of every band, so it stays non-negative), and the p removing the most (c_p·Σ_b S_pb)
     is subtracted."""
@@ -69,11 +75,11 @@ def _feat_block(x, a, nb, f, ok, S, keep):
             best_e = np.float32(0.0)
             bq = -1
             bc = np.float32(0.0)
-            for q in range(P):
-                mn = min(b0 / S[q, 0], b1 / S[q, 1], b2 / S[q, 2], b3 / S[q, 3],
-                         b4 / S[q, 4], b5 / S[q, 5], b6 / S[q, 6], b7 / S[q, 7])
+            for q in range(P):  # S[q, 8:16] = 1 / S[q, :8], S[q, 16] = Σ_b S[q, b] (:func:`_sky_table`)
+                mn = min(b0 * S[q, 8], b1 * S[q, 9], b2 * S[q, 10], b3 * S[q, 11],
+                         b4 * S[q, 12], b5 * S[q, 13], b6 * S[q, 14], b7 * S[q, 15])
                 c = (np.float32(1.0) - keep) * mn
-                e = c * (S[q, 0] + S[q, 1] + S[q, 2] + S[q, 3] + S[q, 4] + S[q, 5] + S[q, 6] + S[q, 7])
+                e = c * S[q, 16]
                 if e > best_e:  # False for NaN: such a spectrum is left as it is
                     best_e, bq, bc = e, q, c
             if bq >= 0:
@@ -218,7 +224,7 @@ def features(spectra: np.ndarray, sky_powers=(), sky_keep: float = 0.3) -> tuple
     x = np.ascontiguousarray(spectra, np.float32)
     if x.ndim != 2 or x.shape[1] != 8:
         raise ValueError(f"safety features need (N, 8) spectra at {FEATURE_BANDS_NM} nm, got {x.shape}")
-    return _features(x, sky_shapes(sky_powers), np.float32(sky_keep))
+    return _features(x, _sky_table(sky_powers), np.float32(sky_keep))
 
 
 @dataclass
@@ -258,7 +264,7 @@ class SafetyModel:
         n = x.shape[0]
         m, sp, lr = np.empty(n, np.float32), np.empty(n, np.float32), np.empty(n, np.float32)
         chunks = 1 if n < 65536 else numba.get_num_threads()
-        _margins(x, chunks, sky_shapes(self.sky_powers), np.float32(self.sky_keep), self.mu, self.L, self.const,
+        _margins(x, chunks, _sky_table(self.sky_powers), np.float32(self.sky_keep), self.mu, self.L, self.const,
                  self.fmean, self.fscale, self.W1, self.b1, self.w2, np.float32(self.c0),
                  np.float32(self.tau_open), np.float32(self.tau_lr), m, sp, lr)
         return m, sp, lr
@@ -382,7 +388,7 @@ class SafetyModel:
 
         def fl(a):
             return [float(x) for x in np.asarray(a, np.float64).reshape(-1)]
-        d = {"model": {"kind": self.name, "version": 1, "features": list(FEATURE_NAMES),
+        d = {"model": {"kind": self.name, "version": 2 if self.sky_powers else 1, "features": list(FEATURE_NAMES),
                        "wavelengths_nm": fl(self.wavelengths_nm), "tau_open": float(self.tau_open),
                        "tau_lr": float(self.tau_lr),
                        **({"sky_powers": [float(p) for p in self.sky_powers], "sky_keep": float(self.sky_keep)}
@@ -407,6 +413,8 @@ class SafetyModel:
             m, q = d["model"], d["discriminant"]
             if m.get("kind") != "safety_open_set":
                 raise ValueError(f"{p}: model kind {m.get('kind')!r} is not safety_open_set")
+            if int(m.get("version", 1)) > 2:
+                raise ValueError(f"{p}: safety model version {m['version']} is newer than this code reads (2)")
             if list(m["features"]) != list(FEATURE_NAMES):
                 raise ValueError(f"{p}: features {m['features']} differ from this version's {list(FEATURE_NAMES)}")
             comps = d["component"]
