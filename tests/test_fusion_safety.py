@@ -176,3 +176,28 @@ def test_sky_unmixing_takes_most_of_an_added_sky_off_a_leaf_and_round_trips(tmp_
     assert np.array_equal(back.margins(fit.spectra)[0], m.margins(fit.spectra)[0])
     plain = SafetyModel(**{**m.__dict__, "sky_powers": ()})
     assert not np.array_equal(plain.margins(fit.spectra)[0], m.margins(fit.spectra)[0])
+
+
+def test_fit_with_the_cameras_own_plants_learns_them_and_keeps_the_threshold_on_the_development_set(tmp_path):
+    from services.fusion.cmd_fit_classes import fit_safety_file
+
+    fit = build_safety_set(20000, seed=25, part="fit")
+    fit.save(tmp_path / "fit.npz")
+    # "the camera's own plants": MUUFL plants seen with a strong added sky and band crosstalk, which the
+    # development set alone never shows
+    own = build_muufl_set(6000, seed=26, split="train")
+    p = np.isin(np.asarray(own.classes)[own.labels], ["Grass", "Vegetation"])
+    wl = np.asarray(own.wavelengths_nm, np.float64)
+    x = own.spectra[p] + (0.3 * (550.0 / wl) ** 4).astype(np.float32)
+    x = 0.8 * x + 0.1 * (np.roll(x, 1, axis=1) + np.roll(x, -1, axis=1))
+    np.savez_compressed(tmp_path / "own.npz", spectra=x[:3000], labels=own.labels[p][:3000],
+                        class_names=np.asarray(own.classes), wavelengths_nm=own.wavelengths_nm)
+    plain, ds = fit_safety_file(tmp_path / "fit.npz", 0.02)
+    with_own, _ = fit_safety_file(tmp_path / "fit.npz", 0.02, add_plants=[tmp_path / "own.npz"])
+    assert with_own.provenance["added_plants"][0]["n_points"] == 3000
+    held = x[3000:]
+    wln = np.asarray(with_own.wavelengths_nm)
+    assert with_own.plants(held, wln).mean() > plain.plants(held, wln).mean() + 0.2
+    is_p = np.isin(np.asarray(ds.classes)[ds.labels], ["Grass", "Vegetation"])
+    pure_neg = ~is_p & ~ds.mixed
+    assert with_own.plants(ds.spectra, wln)[pure_neg].mean() <= 0.02 + 1e-9

@@ -51,6 +51,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sky-powers", default=None, metavar="P,P,...",
                    help="safety: remove a sky component c·(550/λ)^p (p of these) from every spectrum before the "
                         "features (default: none)")
+    p.add_argument("--add-plants", action="append", default=None, metavar="SPECTRA.npz",
+                   help="safety: also fit on the Plants points of this camera's own spectra (as written by "
+                        "tta bench sim-spectra --save); they do not set the threshold")
     p.add_argument("--sky-keep", type=float, default=0.3,
                    help="safety: the plant part keeps at least this share of every band when the sky is removed")
 
@@ -103,7 +106,8 @@ def fit_file(data: str | Path, priors: str = "training", weights: dict[str, floa
 
 
 def fit_safety_file(data: str | Path, false_plant_rate: float = 0.01, open_quantile: float = 0.003,
-                    k_plants: int = 3, hidden: int = 16, sky_powers=(), sky_keep: float = 0.3):
+                    k_plants: int = 3, hidden: int = 16, sky_powers=(), sky_keep: float = 0.3,
+                    add_plants: list[str | Path] | None = None):
     from common.config import PLANTS
     from services.fusion.classes import now_utc
     from services.fusion.muufl_set import LabelledSet, camera_band_names, camera_bands
@@ -117,8 +121,23 @@ def fit_safety_file(data: str | Path, false_plant_rate: float = 0.01, open_quant
     prov = {"tool": "tta fit-classes --kind safety", "created": now_utc(), "data": Path(data).name,
             "data_sha256": digest, "n_points": int(ds.labels.size),
             "set": {k: v for k, v in (ds.meta or {}).items() if not isinstance(v, dict)}}
-    model = SafetyModel.fit(ds.spectra, is_p, ds.wavelengths_nm, k_plants=k_plants, open_quantile=open_quantile,
-                            false_plant_rate=false_plant_rate, hidden=hidden, mixed=ds.mixed, provenance=prov,
+    spectra, mixed = ds.spectra, ds.mixed
+    for extra in add_plants or ():
+        # the camera's own plants (e.g. a scenario seed's points through its cube): Plants examples only, and
+        # marked mixed so the threshold stays set by the development set's pure ¬Plants points
+        with np.load(extra, allow_pickle=False) as z:
+            names, lab, wl = [str(c) for c in z["class_names"]], z["labels"], z["wavelengths_nm"]
+            sel = np.isin(np.asarray(names)[lab], plant_names)
+            x = z["spectra"][sel].astype(np.float32)
+        if wl.shape != ds.wavelengths_nm.shape or np.max(np.abs(wl - ds.wavelengths_nm)) > 5.0:
+            raise ValueError(f"{extra}: bands {np.round(wl).tolist()} nm differ from the set's")
+        spectra = np.concatenate([spectra, x])
+        is_p = np.concatenate([is_p, np.ones(x.shape[0], bool)])
+        mixed = np.concatenate([np.zeros(ds.labels.size, bool) if mixed is None else mixed, np.ones(x.shape[0], bool)])
+        prov.setdefault("added_plants", []).append({"data": Path(extra).name, "n_points": int(x.shape[0]),
+                                                   "sha256": hashlib.sha256(Path(extra).read_bytes()).hexdigest()})
+    model = SafetyModel.fit(spectra, is_p, ds.wavelengths_nm, k_plants=k_plants, open_quantile=open_quantile,
+                            false_plant_rate=false_plant_rate, hidden=hidden, mixed=mixed, provenance=prov,
                             sky_powers=sky_powers, sky_keep=sky_keep)
     return model, ds
 
@@ -127,7 +146,7 @@ def main(args: argparse.Namespace) -> int:
     if args.kind == "safety":
         sky = tuple(float(v) for v in args.sky_powers.split(",")) if args.sky_powers else ()
         model, ds = fit_safety_file(args.data, args.false_plant_rate, args.open_quantile, args.k_plants, args.hidden,
-                                    sky, args.sky_keep)
+                                    sky, args.sky_keep, args.add_plants)
         model.save(args.out)
         print(f"fitted the safety model ({len(model.mu)} Plants components, {model.W1.shape[1]} hidden units; "
               f"tau_open {model.tau_open:.2f}, tau_lr {model.tau_lr:.2f} for a false-plant rate of "

@@ -15,7 +15,9 @@ class Options(ServiceOptions):
                                                        "open-set safety-first model (Plants only where a Plants class "
                                                        "explains the spectrum; not yet the default: it halves the "
                                                        "demo's Plants recall, docs/benchmarks.md)")
-    safety_model: str | None = option(None, "", "safety model TOML for method=safe (none: the shipped fit)")
+    safety_model: str | None = option(None, "", "safety model TOML for method=safe (none: the shipped fit; "
+                                      "services/fusion/data/safety_muufl_camera.toml: also fitted on the demo "
+                                      "camera's own plants, docs/benchmarks.md §7.1)")
     model: str | None = option(None, "", "class-model TOML (none: the shipped MUUFL fit)")
     index_width: float = option(0.2, "", "p(Plants) ramps from 0 to 1 over threshold ± this (index method)", gt=0)
     blue_nm: float | None = option(None, "nm", "surrogate blue band (none: the shortest band)", gt=0)
