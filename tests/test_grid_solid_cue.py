@@ -8,10 +8,10 @@ import numpy as np
 
 from common.config import PAPER_CLASSES
 from common.frames import DensityCloud, MapUpdate
+from common.voxel_index import pack_ijk
 from services.grid_publisher.grid import GridBuilder, GridSettings, solid_columns
 from services.map_keeper.clearing import STOPPED, THROUGH, ClearingSettings, RangeImage
 from services.map_keeper.keeper import KeeperSettings, MapKeeper
-from services.map_keeper.voxels import pack_ijk
 
 C = len(PAPER_CLASSES)
 NAMES = [c.name for c in PAPER_CLASSES]

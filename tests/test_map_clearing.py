@@ -6,9 +6,9 @@ import numpy as np
 
 from common.config import PAPER_CLASSES
 from common.frames import DensityCloud
+from common.voxel_index import pack_ijk
 from services.map_keeper.clearing import ClearingSettings, RangeImage
 from services.map_keeper.keeper import KeeperSettings, MapKeeper
-from services.map_keeper.voxels import pack_ijk
 
 C = len(PAPER_CLASSES)
 

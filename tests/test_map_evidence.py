@@ -7,8 +7,9 @@ import numpy as np
 from common.codec import decode, encode
 from common.config import PAPER_CLASSES
 from common.frames import DensityCloud, MapUpdate
+from common.voxel_index import pack_ijk
 from services.map_keeper.keeper import KeeperSettings, MapKeeper
-from services.map_keeper.voxels import evidence_density, pack_ijk
+from services.map_keeper.voxels import evidence_density
 
 NAMES = [c.name for c in PAPER_CLASSES]
 D = np.array([c.density_kg_m2 for c in PAPER_CLASSES])

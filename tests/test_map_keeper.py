@@ -14,6 +14,7 @@ from common.codec import decode, encode
 from common.config import CLASS_NAMES, PAPER_CLASSES
 from common.frames import DensityCloud, MapUpdate
 from common.geometry import make_T
+from common.voxel_index import pack_ijk, unpack_keys
 from services.map_keeper.keeper import CloudRejected, KeeperSettings, MapKeeper
 from services.map_keeper.store import HEADER, MapStore
 from services.map_keeper.voxels import (
@@ -21,9 +22,7 @@ from services.map_keeper.voxels import (
     VoxelMap,
     aggregate,
     logit,
-    pack_ijk,
     sigmoid,
-    unpack_keys,
 )
 
 C = len(CLASS_NAMES)
@@ -180,12 +179,12 @@ def test_the_key_index_with_its_side_buffer_matches_a_dictionary_of_voxels(buffe
                 model.pop(k)
         assert len(m) == len(model)
         probe = np.unique(np.concatenate([np.array(list(model), np.int64)[: 50], pack_ijk(rng.integers(-40, 40, (20, 3)))]))
-        buffered_lookups += len(m._bk) > 0
+        buffered_lookups += len(m.index.side_keys) > 0
         v = m.lookup(probe, assume_unique=True)
         got = {int(k): (int(h), float(x)) for k, h, x in zip(pack_ijk(v.ijk), v.hits, v.density_max_kg_m2, strict=True)}
         assert got == {k: (model[k][0], np.float32(model[k][1]).item()) for k in probe.tolist() if k in model}
     assert buffered_lookups > 0  # lookups did see keys still in the side index
-    assert m.keys.tolist() == sorted(model) and len(m._bk) == 0
+    assert m.keys.tolist() == sorted(model) and len(m.index.side_keys) == 0
     box = m.in_box(np.array([-1.0, -1.0, -1.0]), np.array([1.0, 1.0, 1.0]))
     ijk = unpack_keys(np.array(sorted(model), np.int64))
     inside = ((ijk >= -10) & (ijk <= 10)).all(axis=1)
@@ -232,11 +231,11 @@ def test_eviction_by_key_ranges_gives_exactly_the_voxels_beyond_the_radius():
                               np.full(len(part), 0.5, np.float32), np.full((len(part), C), 1.0 / C, np.float32),
                               np.ones(len(part), bool), 1, vs))
             if step == 0 and trial % 3:
-                m._merge()
+                m.index.merge()
         cx, cy = rng.uniform(-30, 30, 2)
         r = float(rng.choice([rng.uniform(0.01, 40.0), 10.0, 5.05]))
-        keys = np.union1d(m._mk, m._bk)
-        both += len(m._mk) > 0 and len(m._bk) > 0
+        keys = np.union1d(m.index.main_keys, m.index.side_keys)
+        both += len(m.index.main_keys) > 0 and len(m.index.side_keys) > 0
         c = unpack_keys(keys).astype(np.int64)
         x, y = (c[:, 0] + 0.5) * vs - cx, (c[:, 1] + 0.5) * vs - cy
         want = keys[x * x + y * y > r * r]

@@ -108,7 +108,7 @@ def _nearest_per_bin(p: np.ndarray, d_az: float, d_el: float, n_az: int, n_el: i
 def _seen_through(keys: np.ndarray, voxel_size_m: float, R: np.ndarray, t: np.ndarray, rng: np.ndarray,
                   dia: np.ndarray, sel: np.ndarray, d_az: float, d_el: float, n_az: int, n_el: int, rmin: float,
                   rmax: float, margin: float, rel: float, footprint: float, stop: float) -> np.ndarray:
-    """Per packed voxel key (voxels.pack_ijk layout), what the beam of its bin did, the voxel's centre
+    """Per packed voxel key (common.voxel_index.pack_ijk layout), what the beam of its bin did, the voxel's centre
     put in the LiDAR frame of ``R``, ``t`` (T_world_lidar's rotation and translation): 1 = seen
     through (the nearest return of its direction's bin came from a beam that passed within
     ``footprint`` voxel sizes of its centre and went on beyond it, by more than the margin), 2 =

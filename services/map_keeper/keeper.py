@@ -18,9 +18,10 @@ from common.frames import DensityCloud
 from common.geometry import transform_points
 from common.plants import plants_probability
 from common.sorted_keys import find_sorted
+from common.voxel_index import pack_ijk
 from services.map_keeper.clearing import STOPPED, THROUGH, ClearingSettings, RangeImage
 from services.map_keeper.store import T_DELTA, T_EVICT, MapStore
-from services.map_keeper.voxels import VoxelDelta, VoxelMap, VoxelView, aggregate, pack_ijk
+from services.map_keeper.voxels import VoxelDelta, VoxelMap, VoxelView, aggregate
 
 MAX_COORD_M = 10_000.0
 

@@ -31,9 +31,10 @@ from common.config import TtaConfig
 from common.frames import DensityCloud, DensityEstimate, Frame, MapUpdate, Pose
 from common.options import settings_from
 from common.service import Input, Output, QueryError, Service
+from common.voxel_index import unpack_keys
 from services.map_keeper.keeper import CloudRejected, KeeperSettings, MapKeeper
 from services.map_keeper.options import Options
-from services.map_keeper.voxels import VoxelView, unpack_keys
+from services.map_keeper.voxels import VoxelView
 
 
 class MapKeeperService(Service):

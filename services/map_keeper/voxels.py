@@ -1,7 +1,7 @@
 """The sparse world-frame voxel map of mass density (docs/design.md §1.5), vectorised numpy, no Zenoh.
 
 Voxel ``ijk = floor(p / voxel_size_m)`` (world metres) is packed into one int64 key
-(21 bits per axis, offset 2^20: ±104 km at 0.1 m). Per voxel the map holds:
+(:mod:`common.voxel_index`: 21 bits per axis, offset 2^20, ±104 km at 0.1 m). Per voxel the map holds:
 
 - ``hits`` — points that fell in it, ever;
 - ``density_max_kg_m2`` / ``density_mean_kg_m2`` — max and mean of the points' E[d_m] (kg/m², Eq. 4);
@@ -16,9 +16,10 @@ Voxel ``ijk = floor(p / voxel_size_m)`` (world metres) is packed into one int64 
   ``stops`` the scans whose beam aimed at it returned in it (:meth:`VoxelMap.stopped_in`): together
   its beam *permeability* ``misses / (misses + stops)``, high in porous vegetation, ~0 on a solid surface.
 
-Storage: columns indexed by slot (grown by doubling, freed slots reused) and a sorted key index
-(``keys`` int64 + ``slots`` int32) searched with ``searchsorted``. New voxels go into a small sorted
-side index that is merged into the main one when it outgrows 1/8 of it (at least ``BUFFER_MIN``), so
+Storage: columns indexed by slot (grown by doubling, freed slots reused) and the sorted key index
+of :class:`common.voxel_index.SortedIndex` (``keys`` int64 + ``slots`` int32) searched with
+``searchsorted``. New voxels go into its small sorted side run, merged into the main one when it
+outgrows 1/8 of it (at least ``BUFFER_MIN``; the grid publisher's store shares the index), so
 a cloud costs O(cloud · log map), amortised, instead of an ``np.insert`` of the whole index per cloud
 (at the 1.7 M voxels of a full 60 m map, that copy was paid ten times a second). One cloud becomes a
 :class:`VoxelDelta` (:func:`aggregate`: sort + ``reduceat``), which is what the store logs and what
@@ -31,28 +32,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.slot_columns import SlotColumns
-from common.sorted_keys import concat_ranges, find_sorted, merge_positions, merged
+from common.sorted_keys import concat_ranges
+from common.voxel_index import BIAS, SortedIndex, key_i, key_j, pack_ijk, unpack_keys
 
-BITS = 21
-BIAS = 1 << (BITS - 1)
-MASK = (1 << BITS) - 1
 UNKNOWN_CLASS = 255
-
-
-def pack_ijk(ijk: np.ndarray) -> np.ndarray:
-    """(N, 3) int voxel indices → (N,) int64 keys, ordered by i, then j, then k."""
-    b = np.asarray(ijk, np.int64) + BIAS
-    return (b[:, 0] << (2 * BITS)) | (b[:, 1] << BITS) | b[:, 2]
-
-
-def unpack_keys(keys: np.ndarray) -> np.ndarray:
-    """(N,) int64 keys → (N, 3) int32 voxel indices."""
-    k = np.asarray(keys, np.int64)
-    out = np.empty((len(k), 3), np.int32)
-    out[:, 0] = (k >> (2 * BITS)) - BIAS  # keys are non-negative: the top field needs no mask
-    out[:, 1] = ((k >> BITS) & MASK) - BIAS
-    out[:, 2] = (k & MASK) - BIAS
-    return out
 
 
 def logit(p: np.ndarray) -> np.ndarray:
@@ -197,10 +180,8 @@ class VoxelMap:
         self.voxel_size_m = float(voxel_size_m)
         self.n_classes = int(n_classes)
         self.clamp = float(logodds_clamp)
-        self._mk = np.zeros(0, np.int64)  # main index: sorted keys ...
-        self._ms = np.zeros(0, np.int32)  # ... and their slots
-        self._bk = np.zeros(0, np.int64)  # side index of recent inserts (sorted, disjoint from the main one)
-        self._bs = np.zeros(0, np.int32)
+        #: the key index (common.voxel_index): a sorted main run of keys and slots, and a side run of recent inserts
+        self.index = SortedIndex(np.int32)
         specs = {k: (t, ()) for k, t in self.COLUMNS.items()} | {"class_score": (np.float32, (self.n_classes,))}
         self._slots = SlotColumns(specs, capacity, slot_dtype=np.int32)
         self._cols = self._slots.cols  # the same dict for the map's life (growth replaces its arrays)
@@ -216,35 +197,18 @@ class VoxelMap:
     @property
     def keys(self) -> np.ndarray:
         """Sorted keys of every voxel (merges the side index first)."""
-        self._merge()
-        return self._mk
+        self.index.merge()
+        return self.index.main_keys
 
     @property
     def slots(self) -> np.ndarray:
         """Slots of :attr:`keys`, in the same order."""
-        self._merge()
-        return self._ms
-
-    def _merge(self) -> None:
-        if not len(self._bk):
-            return
-        dest, main = merge_positions(self._mk, self._bk)
-        self._mk, self._ms = merged(self._mk, self._bk, dest, main), merged(self._ms, self._bs, dest, main)
-        self._bk, self._bs = np.zeros(0, np.int64), np.zeros(0, np.int32)
-
-    def _find(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(found, slot) of sorted unique keys ``u``: in the main or the side index."""
-        slot = np.full(len(u), -1, np.int32)
-        for keys, slots in ((self._mk, self._ms), (self._bk, self._bs)):
-            if not len(keys):
-                continue
-            hit, pos = find_sorted(keys, u)
-            slot[hit] = slots[pos[hit]]
-        return slot >= 0, slot
+        self.index.merge()
+        return self.index.main_slots
 
     # sizes ------------------------------------------------------------------------------------
     def __len__(self) -> int:
-        return len(self._mk) + len(self._bk)
+        return len(self.index)
 
     @property
     def capacity(self) -> int:
@@ -265,7 +229,7 @@ class VoxelMap:
     def nbytes(self) -> int:
         """Bytes of the map's arrays in use: the columns up to the highest slot ever handed out (the
         reserve beyond it is address space only, see :attr:`RESERVE`) plus the index arrays."""
-        return int(self._slots.nbytes_used + self._mk.nbytes + self._ms.nbytes + self._bk.nbytes + self._bs.nbytes)
+        return int(self._slots.nbytes_used + self.index.nbytes)
 
     # updates ----------------------------------------------------------------------------------
     def apply(self, delta: VoxelDelta) -> np.ndarray:
@@ -274,16 +238,15 @@ class VoxelMap:
         if len(delta) == 0:
             return np.zeros(0, np.int32)
         u = delta.keys
-        found, slot = self._find(u)
+        found, slot = self.index.lookup(u)
         new = ~found
         if new.any():
             new_slots = self._slots.take(int(new.sum()), zero=True)  # rows accumulate: zeroed
             slot[new] = new_slots
-            pos = np.searchsorted(self._bk, u[new])
-            self._bk = np.insert(self._bk, pos, u[new])
-            self._bs = np.insert(self._bs, pos, new_slots)
-            if len(self._bk) > max(self.BUFFER_MIN, len(self._mk) // 8):
-                self._merge()
+            ix = self.index
+            ix.insert(u[new], new_slots)
+            if len(ix.side_keys) > max(self.BUFFER_MIN, len(ix.main_keys) // 8):
+                ix.merge()
         c = self._cols
         h_old = c["hits"][slot]
         h_new = h_old + delta.count
@@ -299,21 +262,13 @@ class VoxelMap:
     def near(self, lo_m: np.ndarray, hi_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Positions (main index, side index) of the voxels whose index lies in the world box
         [lo_m, hi_m] (metres), without merging the side index: O(voxels in the box's i range)."""
-        lo = np.clip(np.floor(np.asarray(lo_m, np.float64) / self.voxel_size_m).astype(np.int64), -BIAS, BIAS - 1)
-        hi = np.clip(np.floor(np.asarray(hi_m, np.float64) / self.voxel_size_m).astype(np.int64), -BIAS, BIAS - 1)
-        out = []
-        for k in (self._mk, self._bk):
-            a = np.searchsorted(k, pack_ijk(np.array([[lo[0], -BIAS, -BIAS]])))[0]
-            b = np.searchsorted(k, pack_ijk(np.array([[hi[0], BIAS - 1, BIAS - 1]])), side="right")[0]
-            kk = k[a:b]
-            j = ((kk >> BITS) & MASK) - BIAS
-            z = (kk & MASK) - BIAS
-            out.append(a + np.flatnonzero((j >= lo[1]) & (j <= hi[1]) & (z >= lo[2]) & (z <= hi[2])))
-        return out[0], out[1]
+        lo = np.floor(np.asarray(lo_m, np.float64) / self.voxel_size_m).astype(np.int64)
+        hi = np.floor(np.asarray(hi_m, np.float64) / self.voxel_size_m).astype(np.int64)
+        return self.index.box_positions(lo, hi)
 
     def keys_at(self, main_pos: np.ndarray, side_pos: np.ndarray) -> np.ndarray:
         """Keys at positions of :meth:`near` (main first, then side)."""
-        return np.concatenate([self._mk[main_pos], self._bk[side_pos]])
+        return self.index.keys_at(main_pos, side_pos)
 
     def see_through(self, main_pos: np.ndarray, side_pos: np.ndarray, l_miss: float, l_remove: float,
                     hit_before_ns: int | None = None) -> np.ndarray:
@@ -321,7 +276,7 @@ class VoxelMap:
         occupancy −``l_miss``, ``misses`` + 1; those at or below ``l_remove`` and last hit before
         ``hit_before_ns`` (None: whenever) are removed. Returns the removed keys (sorted)."""
         c = self._cols
-        slots = np.concatenate([self._ms[main_pos], self._bs[side_pos]])
+        slots = self.index.slots_at(main_pos, side_pos)
         if not len(slots):
             return np.zeros(0, np.int64)
         occ = c["occ"][slots] - np.float32(l_miss)
@@ -337,7 +292,7 @@ class VoxelMap:
             # it; clearing it only churned the grid's ground bands
             keys = self.keys_at(main_pos, side_pos)[gone]
             above = np.full(len(keys), -1, np.int64)  # voxels above the column's lowest one (−1: it is the lowest)
-            for index in (self._mk, self._bk):  # the lowest key in [key − depth, key − 1]: same column
+            for index in (self.index.main_keys, self.index.side_keys):  # the lowest key in [key − depth, key − 1]: same column
                 pos = np.searchsorted(index, keys - self.BOTTOM_DEPTH)
                 low = index[np.minimum(pos, len(index) - 1)] if len(index) else keys
                 has = (pos < len(index)) & (low < keys)
@@ -352,7 +307,7 @@ class VoxelMap:
     def stopped_in(self, main_pos: np.ndarray, side_pos: np.ndarray) -> None:
         """One scan's beam aimed at each voxel at these positions (:meth:`near`) returned in it
         (:meth:`services.map_keeper.clearing.RangeImage.beam_test`): ``stops`` + 1."""
-        slots = np.concatenate([self._ms[main_pos], self._bs[side_pos]])
+        slots = self.index.slots_at(main_pos, side_pos)
         if len(slots):
             self._cols["stops"][slots] += 1
 
@@ -361,11 +316,8 @@ class VoxelMap:
         keys = np.asarray(keys, np.int64)
         if len(keys) == 0 or len(self) == 0:
             return np.zeros(0, np.int64)
-        pos = []
-        for index in (self._mk, self._bk):
-            hit, p = find_sorted(index, keys)
-            pos.append(np.unique(p[hit]))
-        return self._drop(*pos)
+        hm, pm, hs, ps = self.index.find(keys)
+        return self._drop(np.unique(pm[hm]), np.unique(ps[hs]))
 
     def evict(self, center_xy: np.ndarray | None, radius_m: float | None, now_ns: int | None,
               horizon_s: float | None) -> np.ndarray:
@@ -377,37 +329,35 @@ class VoxelMap:
             return np.zeros(0, np.int64)
         radius = center_xy is not None and bool(radius_m)
         if now_ns is not None and horizon_s:
-            self._merge()
-            bad = self._cols["last_seen"][self._ms] < now_ns - int(horizon_s * 1e9)
+            self.index.merge()
+            bad = self._cols["last_seen"][self.index.main_slots] < now_ns - int(horizon_s * 1e9)
             if radius:
-                bad[self._outside_radius(self._mk, float(center_xy[0]), float(center_xy[1]), float(radius_m))] = True
+                bad[self._outside_radius(self.index.main_keys, float(center_xy[0]), float(center_xy[1]),
+                                         float(radius_m))] = True
             return self._drop(np.flatnonzero(bad), np.zeros(0, np.int64))
         if not radius:
             return np.zeros(0, np.int64)
         c = (float(center_xy[0]), float(center_xy[1]), float(radius_m))
-        return self._drop(self._outside_radius(self._mk, *c), self._outside_radius(self._bk, *c))
+        return self._drop(self._outside_radius(self.index.main_keys, *c), self._outside_radius(self.index.side_keys, *c))
 
     def _drop(self, main_pos: np.ndarray, side_pos: np.ndarray) -> np.ndarray:
         """Remove the voxels at the (sorted, unique) positions ``main_pos`` of the main index and
         ``side_pos`` of the side index, freeing their slots; returns their keys, sorted."""
         if not len(main_pos) and not len(side_pos):
             return np.zeros(0, np.int64)
-        removed = np.concatenate([self._mk[main_pos], self._bk[side_pos]])
+        removed = self.index.keys_at(main_pos, side_pos)
         if len(main_pos) and len(side_pos):
             removed.sort()
         self.removals += 1
         self._drops = self._drops[-(self.DROPS_KEPT - 1):] + [(self.removals, removed)]
-        self._slots.release(np.concatenate([self._ms[main_pos], self._bs[side_pos]]))
-        if len(main_pos):
-            self._mk, self._ms = np.delete(self._mk, main_pos), np.delete(self._ms, main_pos)
-        if len(side_pos):
-            self._bk, self._bs = np.delete(self._bk, side_pos), np.delete(self._bs, side_pos)
+        self._slots.release(self.index.slots_at(main_pos, side_pos))
+        self.index.delete(main_pos, side_pos)
         return removed
 
     def _far(self, k: np.ndarray, cx: float, cy: float, r: float) -> np.ndarray:
         """The exact test: voxel centre (horizontal) farther than ``r`` from (cx, cy)."""
-        x = (((k >> (2 * BITS)) & MASK) - BIAS + 0.5) * self.voxel_size_m - cx
-        y = (((k >> BITS) & MASK) - BIAS + 0.5) * self.voxel_size_m - cy
+        x = (key_i(k) + 0.5) * self.voxel_size_m - cx
+        y = (key_j(k) + 0.5) * self.voxel_size_m - cy
         return x * x + y * y > r * r
 
     def _outside_radius(self, k: np.ndarray, cx: float, cy: float, r: float) -> np.ndarray:
@@ -446,22 +396,14 @@ class VoxelMap:
         keys = np.asarray(keys, np.int64)
         if not assume_unique:
             keys = np.unique(keys)
-        found, slot = self._find(keys)
+        found, slot = self.index.lookup(keys)
         return self._view(keys[found], slot[found])
 
     def in_box(self, lo_m: np.ndarray, hi_m: np.ndarray) -> VoxelView:
         """Voxels whose index lies in the world box [lo_m, hi_m] (metres, inclusive of touched voxels)."""
-        lo = np.floor(np.asarray(lo_m, np.float64) / self.voxel_size_m).astype(np.int64)
-        hi = np.floor(np.asarray(hi_m, np.float64) / self.voxel_size_m).astype(np.int64)
-        lo, hi = np.clip(lo, -BIAS, BIAS - 1), np.clip(hi, -BIAS, BIAS - 1)
-        a = np.searchsorted(self.keys, pack_ijk(np.array([[lo[0], -BIAS, -BIAS]])))[0]
-        b = np.searchsorted(self.keys, pack_ijk(np.array([[hi[0], BIAS - 1, BIAS - 1]])), side="right")[0]
-        k = self.keys[a:b]
-        j = ((k >> BITS) & MASK) - BIAS
-        z = (k & MASK) - BIAS
-        m = (j >= lo[1]) & (j <= hi[1]) & (z >= lo[2]) & (z <= hi[2])
-        idx = a + np.flatnonzero(m)
-        return self._view(self._mk[idx], self._ms[idx])
+        self.index.merge()
+        idx, _ = self.near(lo_m, hi_m)
+        return self._view(self.index.main_keys[idx], self.index.main_slots[idx])
 
     def everything(self) -> VoxelView:
         return self._view(self.keys, self.slots)
@@ -512,8 +454,7 @@ class VoxelMap:
         n = len(state["keys"])
         m = cls(voxel_size_m, n_classes, logodds_clamp, capacity=max(n, cls.RESERVE),
                 class_density_kg_m2=class_density_kg_m2, class_is_surface=class_is_surface)
-        m._mk = np.array(state["keys"], np.int64)
-        m._ms = np.arange(n, dtype=np.int32)
+        m.index.set_main(np.array(state["keys"], np.int64), np.arange(n, dtype=np.int32))
         for k in m._cols:
             if k in state:
                 m._cols[k][:n] = state[k]
