@@ -1,6 +1,6 @@
-"""Small numpy helpers for the sorted int64 key indexes of the voxel stores (the map keeper's
-``VoxelMap``, the grid publisher's ``VoxelStore``): each keeps a sorted main run plus a small sorted
-side run of recent inserts, and reads key ranges with ``searchsorted``."""
+"""Small numpy helpers for sorted int64 key arrays: the voxel index of :mod:`common.voxel_index`
+(a sorted main run plus a small sorted side run of recent inserts, key ranges read with
+``searchsorted``) and the grid's per-tile sorted multisets."""
 from __future__ import annotations
 
 import numpy as np

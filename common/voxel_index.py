@@ -56,12 +56,17 @@ def key_k(keys: np.ndarray) -> np.ndarray:
     return (np.asarray(keys, np.int64) & MASK) - BIAS
 
 
-def column_bounds(ij: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(lo, hi) inclusive key bounds of the voxels of the (i, j) columns ``ij`` (M, ≥2 int): every k.
-    Sorted columns give sorted, disjoint ranges (what :meth:`SortedIndex.range_slots` takes)."""
+def column_keys(ij: np.ndarray) -> np.ndarray:
+    """(M,) int64 keys of the (i, j) voxel columns ``ij`` (M, ≥2 int): a voxel key without its k
+    field (``key >> BITS``), so they sort as the columns' voxels do."""
     ij = np.asarray(ij)
-    ck = ((ij[:, 0].astype(np.int64) + BIAS) << BITS) | (ij[:, 1].astype(np.int64) + BIAS)
-    lo = ck << BITS
+    return ((ij[:, 0].astype(np.int64) + BIAS) << BITS) | (ij[:, 1].astype(np.int64) + BIAS)
+
+
+def column_bounds(ck: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) inclusive voxel-key bounds of the columns of :func:`column_keys` ``ck``: every k.
+    Sorted unique columns give sorted, disjoint ranges (what :meth:`SortedIndex.range_slots` takes)."""
+    lo = np.asarray(ck, np.int64) << BITS
     return lo, lo | MASK
 
 

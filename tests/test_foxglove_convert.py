@@ -210,7 +210,7 @@ def test_shipped_layout_shows_cloud_grid_paths_images_and_counters_on_channels_t
     from pathlib import Path
 
     from deploy.foxglove.translate import CHANNELS
-    from services.grid_publisher.grid import LAYERS
+    from services.grid_publisher.layers import LAYERS
 
     layout = json.loads((Path(__file__).resolve().parents[1] / "docs" / "foxglove-layout.json").read_text())
     panels = layout["configById"]

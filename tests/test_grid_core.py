@@ -6,7 +6,9 @@ import pytest
 
 from common.codec import FrameError
 from common.frames import MapUpdate
-from services.grid_publisher.grid import GridBuilder, GridSettings, VoxelStore, fill_value
+from services.grid_publisher.grid import GridBuilder, GridSettings
+from services.grid_publisher.layers import fill_value
+from services.grid_publisher.voxel_store import VoxelStore
 
 VS = 0.1
 

@@ -6,7 +6,7 @@ import numpy as np
 
 from common.geometry import make_T, rot_z
 from services.grid_publisher.footprint import FootprintTrail
-from services.grid_publisher.grid import empty_layers
+from services.grid_publisher.layers import empty_layers
 
 
 def test_the_trail_of_the_footprint_is_known_ground_and_nothing_else_changes():

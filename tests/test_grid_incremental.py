@@ -9,8 +9,9 @@ import pytest
 from test_grid_store import apply_to_model
 
 from common.frames import MapUpdate
-from services.grid_publisher.grid import LAYERS, GridBuilder, GridSettings
+from services.grid_publisher.grid import GridBuilder, GridSettings
 from services.grid_publisher.ground import GroundSettings
+from services.grid_publisher.layers import LAYERS
 
 CLASSES = ["Grass", "Vegetation", "Track", "Building", "Pedestrian", "Obstacle", "Other"]
 
@@ -177,7 +178,7 @@ def test_a_reobservation_that_changes_no_cell_field_recomputes_no_cell(min_hits)
 
 
 def test_the_voxel_store_matches_a_dictionary_of_voxels_over_random_updates_and_evictions():
-    from services.grid_publisher.grid import VoxelStore
+    from services.grid_publisher.voxel_store import VoxelStore
 
     rng = np.random.default_rng(11)
     st, ref = VoxelStore(), {}

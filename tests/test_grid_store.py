@@ -8,7 +8,8 @@ from __future__ import annotations
 import numpy as np
 
 from common.frames import MapUpdate
-from services.grid_publisher.grid import VoxelStore, pack_ijk
+from common.voxel_index import pack_ijk
+from services.grid_publisher.voxel_store import VoxelStore
 
 
 def _update(rng, ijk, seq, evicted, full=False) -> MapUpdate:
@@ -106,8 +107,8 @@ def test_the_buffered_store_equals_a_dictionary_over_random_updates_evictions_an
 def test_the_voxels_of_a_few_ground_tiles_are_found_by_key_ranges_exactly():
     """GridBuilder._tile_ijk (key-range lookup, for refitting a few tiles) holds every voxel whose
     centre lies in the tiles, in key order, as a filter over the whole map does."""
-    from services.grid_publisher.grid import GridBuilder, GridSettings, _lowest_of_sorted
-    from services.grid_publisher.ground import GroundSettings
+    from services.grid_publisher.grid import GridBuilder, GridSettings
+    from services.grid_publisher.ground import GroundSettings, lowest_of_sorted
 
     rng = np.random.default_rng(5)
     b = GridBuilder(GridSettings(ground=GroundSettings(tile_m=1.3)))  # tile edges off the voxel lattice
@@ -122,7 +123,7 @@ def test_the_voxels_of_a_few_ground_tiles_are_found_by_key_ranges_exactly():
         mine = np.array([(x, y) in tiles for x, y in zip(gx.tolist(), gy.tolist(), strict=True)], bool)
         want = np.array([(x, y) in tiles for x, y in zip(tx.tolist(), ty.tolist(), strict=True)], bool)
         np.testing.assert_array_equal(got[mine], every[want])  # same voxels, same (key) order
-        assert len(_lowest_of_sorted(got[mine])) == len(_lowest_of_sorted(every[want]))
+        assert len(lowest_of_sorted(got[mine])) == len(lowest_of_sorted(every[want]))
 
 
 def test_prune_forgets_far_voxels_as_an_eviction_and_the_grid_stays_exact():

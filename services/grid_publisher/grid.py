@@ -1,32 +1,27 @@
-"""Map → grid core (docs/design.md §1.6): a local copy of the voxel map kept from MapUpdate deltas, turned
-into a robot-centred multi-layer grid (grid_map style: named float32 layers, one geometry).
+"""Map → grid builder (docs/design.md §1.6): the grid publisher's copy of the voxel map turned into a
+robot-centred multi-layer grid (grid_map style: named float32 layers, one geometry). The rooms:
 
-- :class:`VoxelStore` applies MapUpdate frames (changed voxels replace old ones, evicted voxels
-  go, ``full`` replaces everything), sorted packed keys, vectorised (no Python loop per voxel).
-- :func:`build_grid` removes the ground (per-tile RANSAC planes, ``ground.py``) and everything
-  above the robot's height over the ground, then per cell: ``density_kg_m2`` = max density of the
-  remaining voxels of its Z column; cells that saw only ground = 0; never seen = ``unknown_kg_m2``
-  (the robot mass read as kg/m², the paper's initial value: unknown space is costly).
+- :mod:`~services.grid_publisher.voxel_store` — :class:`VoxelStore`, the copy of the map kept from
+  MapUpdate deltas (per-voxel columns over the voxel index shared with the map keeper);
+- :mod:`~services.grid_publisher.ground` — the ground planes (per-tile RANSAC) and
+  :mod:`~services.grid_publisher.ground_band` — the per-tile ground band above them;
+- :mod:`~services.grid_publisher.layers` — the layer names, empty and fill values, the terrain
+  layers and the world-lattice layer box;
+- here: :class:`GridSettings` and :class:`GridBuilder`. A build removes the ground and everything
+  above the robot's height over the ground, then per cell reduces the remaining voxels of its
+  column (:meth:`GridBuilder._reduce`): cells that saw only ground = 0; never seen =
+  ``unknown_kg_m2`` (the robot mass read as kg/m², the paper's initial value: unknown space is costly).
 
-- :class:`GridBuilder` keeps the per-cell layers on the world cell lattice for the tiles around
-  the window and, per build, recomputes only the cells the MapUpdates since the last build touched
-  (plus the cells of tiles whose ground plane changed, and those a moved ground band passes); the
-  window is a crop. :meth:`GridBuilder.full_layers` recomputes the window from every voxel: the
-  reference the incremental result equals exactly (tests/test_grid_incremental.py). A tile's ground
-  band is computed over the whole tile, so a cell's values never depend on where the window is.
+:class:`GridBuilder` keeps the per-cell layers on the world cell lattice for the tiles around the
+window and, per build, recomputes only the cells the MapUpdates since the last build touched (plus
+the cells of tiles whose ground plane changed, and those a moved ground band passes); the window is
+a crop. :meth:`GridBuilder.full_layers` recomputes the window from every voxel: the reference the
+incremental result equals exactly (tests/test_grid_incremental.py). A tile's ground band is computed
+over the whole tile, so a cell's values never depend on where the window is.
 
-Layers: ``density_kg_m2`` (kg/m²), ``known`` (1/0), ``ground_z`` (m, world; NaN without a ground
-plane), ``max_height`` (m above ground of the highest kept voxel top; 0 for bare ground, NaN
-unknown), ``p_plants`` (of the densest voxel of the column: obstacle voxels, else ground voxels;
-NaN unknown), ``class`` (class id of that voxel, index into the map's ``class_names``; −1 unknown).
-Cell (r, c) covers x ∈ [x0 + c·res, +res), y ∈ [y0 + r·res, +res) (row = y, col = x).
-
-The per-tile ground bands are read off the sorted heights by :func:`_band_from_sorted` with the same
-float64 arithmetic as ``np.median`` + ``np.percentile`` (checked bit-equal to numpy on 300 k random
-and voxel-lattice tie cases), without their per-call cost. Where the CPU of an update goes: the
-column-range lookups of the recomputed cells (``range_slots``), the pairs and the reduction, the
-store apply, the tiles' near-ground multisets (one insert/delete per touched tile) and the periodic
-ground refit (figures: docs/benchmarks.md §9).
+Where the CPU of an update goes: the column-range lookups of the recomputed cells
+(``range_slots``), the pairs and the reduction, the store apply, the tiles' near-ground multisets
+(one insert/delete per touched tile) and the periodic ground refit (figures: docs/benchmarks.md §9).
 """
 from __future__ import annotations
 
@@ -36,309 +31,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.codec import FrameError
 from common.frames import MapUpdate
-from common.slot_columns import SlotColumns
-from common.sorted_keys import concat_ranges, find_sorted, merge_positions, merged, range_bounds
-from services.grid_publisher.ground import GroundModel, GroundSettings
-
-_OFF = 1 << 20
-_LIM = 1 << 20
-# the voxel fields a cell's layers are made of (with ijk and the min_hits membership): a re-observed
-# voxel whose fields here did not change (only its hits / last_seen / mean density did) changes no cell
-_CELL_FIELDS = ("density", "density_up", "weight", "p_plants", "class_id")
-#: ... and the beam counts, which a cell reads only from voxels without raised evidence (density_up
-#: unclassified: the geometric cue of a column without spectral evidence)
-_BEAM_FIELDS = ("through", "stopped")
-LAYERS = ("density_kg_m2", "known", "classified", "ground_z", "slope_deg", "step_m", "max_height", "p_plants", "class")
-#: the store's ``density`` / ``density_up`` of a voxel without such evidence (NaN in the MapUpdate)
-UNCLASSIFIED = -1.0
-
-
-def pack_ijk(ijk: np.ndarray) -> np.ndarray:
-    """int32 (M, 3) voxel indices -> int64 keys (21 bits per axis, ±2^20 voxels)."""
-    a = np.asarray(ijk, np.int64) + _OFF
-    return (a[:, 0] << 42) | (a[:, 1] << 21) | a[:, 2]
-
-
-def unpack_keys(keys: np.ndarray) -> np.ndarray:
-    mask = (1 << 21) - 1
-    return np.stack([(keys >> 42) & mask, (keys >> 21) & mask, keys & mask], axis=1).astype(np.int64) - _OFF
-
-
-class VoxelStore:
-    """The grid publisher's copy of the map: packed keys plus per-voxel attributes.
-
-    Storage (so that applying an update costs O(update · log map), amortised, not O(map)): the
-    attribute arrays are indexed by *slot*, and a voxel keeps its slot while it lives (but for a
-    re-layout, below). A sorted key index finds the slots: a *main* run (``_mk`` keys,
-    ``_ms`` slots) plus a small sorted side buffer of new keys (``_bk``, ``_bi``). Evicted voxels of
-    the main run stay in it as dead entries (``_alive`` False), and re-inserting such a key revives
-    its slot; evicted buffer keys leave the buffer. When the buffer exceeds 1/8 of the main run, or
-    the dead entries 1/8 of all, the index is rebuilt from the live voxels (one sorted run) and the
-    dead slots go to a free list that new voxels take first; only every ``RELAYOUT_EVERY``-th merge
-    also rebuilds the attribute arrays in key order (:meth:`compact`). Doing that at every merge
-    made those updates the pipeline's latency tail (docs/benchmarks.md §9).
-
-    Public arrays ``keys``, ``ijk_``, ``density``, ``p_plants``, ``class_id``, ``hits`` are the
-    voxels in key order (gathered, after a merge). :meth:`col` gives the physical arrays (by slot,
-    dead and free slots included) that :meth:`key_order` / :meth:`range_slots` index — what the
-    grid builder uses.
-    """
-
-    FIELDS = ("ijk_", "density", "density_up", "weight", "p_plants", "class_id", "hits", "through", "stopped")
-    #: ``density`` / ``density_up``: the voxel's evidence densities (kg/m², MapUpdate.density_kg_m2 /
-    #: density_raised_kg_m2), :data:`UNCLASSIFIED` without evidence; ``weight``: its spectral points;
-    #: ``through`` / ``stopped``: the beams aimed at it that went through / stopped in it
-    #: (MapUpdate.beam_through / beam_stopped; 0 when the update carries none)
-    _DTYPES = {"keys": (np.int64, ()), "ijk_": (np.int32, (3,)), "density": (np.float32, ()),
-               "density_up": (np.float32, ()), "weight": (np.float32, ()),
-               "p_plants": (np.float32, ()), "class_id": (np.uint8, ()), "hits": (np.uint32, ()),
-               "through": (np.uint32, ()), "stopped": (np.uint32, ())}
-
-    def __init__(self, beams_matter: bool = True) -> None:
-        self.voxel_size_m: float | None = None
-        self.class_names: list[str] = []
-        #: a change of a voxel's beam counts recomputes its cells (False: the geometric cue is off,
-        #: nothing reads them; they are still kept)
-        self.beams_matter = beams_matter
-        self.last_membership_ijk = np.zeros((0, 3), np.int64)
-        self.last_presence_ijk = np.zeros((0, 3), np.int64)
-        self.last_membership_sign = np.zeros(0, np.int8)
-        self.clear()
-
-    def clear(self) -> None:
-        # the attributes by slot, and whether a slot holds a live voxel (common.slot_columns)
-        self._slots = SlotColumns(self._DTYPES | {"alive": (bool, ())}, self.RESERVE)
-        self._a = self._slots.cols         # the same dict until the next clear (growth replaces its arrays)
-        self._live = 0                     # live voxels
-        self._mk = np.zeros(0, np.int64)   # main index: sorted keys (dead entries included) ...
-        self._ms = np.zeros(0, np.int64)   # ... and their slots
-        self._bk = np.zeros(0, np.int64)   # side buffer: sorted new keys (all live) ...
-        self._bi = np.zeros(0, np.int64)   # ... and their slots
-        self._merges = 0
-        self._scratch = np.zeros(0, np.uint8)  # the re-layout's gather buffer, kept for the next one
-
-    def __len__(self) -> int:
-        return self._live
-
-    @property
-    def _n(self) -> int:
-        """Slots handed out so far (live, dead or free)."""
-        return self._slots.used
-
-    @property
-    def _alive(self) -> np.ndarray:
-        return self._a["alive"]
-
-    def _dead_entries(self) -> int:
-        return len(self._mk) + len(self._bk) - self._live
-
-    def col(self, name: str) -> np.ndarray:
-        """Physical array ``name`` (slots [0, _n), dead and free ones included; no merge)."""
-        return self._a[name][:self._n]
-
-    def live_ijk(self) -> np.ndarray:
-        """(M, 3) ijk of the live voxels in slot order (no merge, no sort)."""
-        return self._a["ijk_"][:self._n][self._alive[:self._n]]
-
-    def _main_live(self) -> tuple[np.ndarray, np.ndarray]:
-        """(keys, slots) of the live entries of the main run, in key order."""
-        if not self._dead_entries():
-            return self._mk, self._ms
-        ok = self._alive[self._ms]
-        return self._mk[ok], self._ms[ok]
-
-    def key_order(self) -> np.ndarray:
-        """Slots of the live voxels in key order (a merge of the main run and the buffer; O(map))."""
-        mk, ms = self._main_live()
-        if not len(self._bk):
-            return ms
-        return merged(ms, self._bi, *merge_positions(mk, self._bk))
-
-    def range_slots(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-        """Slots of the live voxels with lo[q] ≤ key ≤ hi[q] for the disjoint sorted ranges q, in key order."""
-        parts = []
-        for keys, slots in ((self._mk, self._ms), (self._bk, self._bi)):
-            idx = concat_ranges(*range_bounds(keys, lo, hi))
-            if len(idx):
-                parts.append(slots[idx])
-        if not parts:
-            return np.zeros(0, np.int64)
-        idx = np.concatenate(parts)
-        if len(parts) > 1:
-            idx = idx[np.argsort(self._a["keys"][idx], kind="stable")]
-        return idx[self._alive[idx]] if self._dead_entries() else idx
-
-    #: every this many merges also lays the attributes out in key order again (see :meth:`compact`)
-    RELAYOUT_EVERY = 4
-    #: slots reserved up front (:mod:`common.slot_columns`: address space until written, so a map
-    #: below it never grows by copying), as the map keeper's ``VoxelMap.RESERVE``
-    RESERVE = 1 << 22
-
-    def compact(self, relayout: bool | None = None) -> None:
-        """Merge the buffer into the main run and drop the dead entries. Usually only the index is
-        rebuilt and the dead slots become free; every ``RELAYOUT_EVERY``-th merge (or ``relayout``)
-        also gathers the attributes into key order, because the builder's column reads are faster on
-        key-ordered slots: without it, free-slot reuse scattered them and the builds took more CPU.
-        The gather goes in place through one kept scratch buffer (into new arrays it costs about
-        twice as much, most of it first touches of their fresh pages; docs/benchmarks.md §9)."""
-        if not len(self._bk) and not self._dead_entries():
-            return
-        order = self.key_order()
-        self._merges += 1
-        if relayout or (relayout is None and self._merges % self.RELAYOUT_EVERY == 0):
-            # in place, one column at a time through one scratch buffer: new arrays would be fresh
-            # memory every time, whose first touch costs more than the gather (page faults)
-            n = len(order)
-            row_bytes = {f: self._a[f][:1].nbytes for f in self._DTYPES}
-            widest = max(row_bytes.values())
-            if self._scratch.nbytes < widest * n:  # sized for the whole capacity: once
-                self._scratch = np.empty(widest * self._slots.capacity, np.uint8)
-            for f in self._DTYPES:
-                a = self._a[f]
-                tmp = self._scratch[: row_bytes[f] * n].view(a.dtype).reshape((n,) + a.shape[1:])
-                np.take(a, order, axis=0, out=tmp, mode="clip")  # "raise" would buffer out: one more copy
-                a[:n] = tmp
-            self._alive[:n] = True
-            self._alive[n:self._n] = False  # beyond _n nothing was ever written (the reserve stays untouched)
-            self._slots.reset(n)
-            self._live = n
-            self._mk, self._ms = self._a["keys"][:n].copy(), np.arange(n)
-        else:
-            self._mk, self._ms = self._a["keys"][order], order
-            self._slots.reset(self._n, free=np.flatnonzero(~self._alive[:self._n]))  # the dead slots
-        self._bk = np.zeros(0, np.int64)
-        self._bi = np.zeros(0, np.int64)
-
-    def _sorted(self, name: str) -> np.ndarray:
-        self.compact()
-        return self._a[name][self._ms]
-
-    keys = property(lambda self: self._sorted("keys"))
-    ijk_ = property(lambda self: self._sorted("ijk_"))
-    density = property(lambda self: self._sorted("density"))
-    density_up = property(lambda self: self._sorted("density_up"))
-    weight = property(lambda self: self._sorted("weight"))
-    p_plants = property(lambda self: self._sorted("p_plants"))
-    class_id = property(lambda self: self._sorted("class_id"))
-    hits = property(lambda self: self._sorted("hits"))
-
-    def ijk(self) -> np.ndarray:
-        """(M, 3) int32 voxel indices, in key order."""
-        return self.ijk_
-
-    def apply(self, up: MapUpdate, min_hits: int = 1) -> np.ndarray | None:
-        """Apply one update; returns the (M, 3) ijk of the voxels that can change a cell (None =
-        everything changed): new and evicted ones, and re-observed ones whose ``_CELL_FIELDS`` or
-        ``min_hits`` membership changed, or whose beam counts (``_BEAM_FIELDS``) changed while they
-        hold no raised evidence (the only voxels whose beams a cell reads). A map update lists every voxel a cloud hit, and most of
-        them (docs/benchmarks.md §9) changed only their hits count, last-seen time and mean density,
-        which no layer reads. ``last_presence_ijk`` is the (M, 3) ijk of the voxels inserted or evicted (what
-        the ground planes are fitted from); ``last_membership_ijk`` the (M, 3) ijk of the voxels
-        that entered (sign +1 in ``last_membership_sign``) or left (−1) the set of voxels with at
-        least ``min_hits`` hits (inserted, evicted, hits crossing it).
-        Raises FrameError for indices beyond ±2^20 voxels."""
-        for name in ("ijk", "evicted_ijk"):
-            a = getattr(up, name)
-            if len(a) and np.abs(a.astype(np.int64)).max() >= _LIM:
-                raise FrameError(up.schema_id, name, f"voxel index beyond ±{_LIM} (map too far from the origin)")
-        everything = False
-        if self.voxel_size_m is not None and abs(self.voxel_size_m - up.voxel_size_m) > 1e-9 and len(self):
-            self.clear()  # a new map geometry: the old voxels mean nothing any more
-            everything = True
-        self.voxel_size_m = float(up.voxel_size_m)
-        if up.class_names:
-            self.class_names = list(up.class_names)
-        new_keys = pack_ijk(up.ijk)
-        # last occurrence wins inside one update
-        order = np.argsort(new_keys, kind="stable")
-        sk = new_keys[order]
-        last = np.r_[sk[1:] != sk[:-1], True] if len(sk) else np.zeros(0, bool)
-        sel = order[last]
-        new_keys = new_keys[sel]
-        if up.full:
-            self.clear()
-            everything = True
-        A, alive = self._a, self._alive
-        ev = pack_ijk(up.evicted_ijk) if len(up.evicted_ijk) else np.zeros(0, np.int64)
-        member, sign = [np.zeros((0, 3), np.int64)], [np.zeros(0, np.int8)]
-        if len(ev) and self._live:  # evictions: dead entries (main run) / out of the buffer
-            in_m, pm = find_sorted(self._mk, ev)
-            hm = self._ms[np.unique(pm[in_m])]
-            hm = hm[alive[hm]]
-            in_b, pb = find_sorted(self._bk, ev)
-            hb = np.unique(pb[in_b])
-            hit = np.concatenate([hm, self._bi[hb]])
-            if len(hit):
-                if len(hm) and len(hb):
-                    hit = hit[np.argsort(A["keys"][hit], kind="stable")]
-                member.append(A["ijk_"][hit][A["hits"][hit] >= min_hits].astype(np.int64))
-                sign.append(np.full(len(member[-1]), -1, np.int8))
-                alive[hit] = False
-                self._live -= len(hit)
-                if len(hb):
-                    self._bk, self._bi = np.delete(self._bk, hb), np.delete(self._bi, hb)
-        unc = np.float32(UNCLASSIFIED)
-        vals = {"ijk_": up.ijk[sel].astype(np.int32), "density": np.nan_to_num(up.density_kg_m2[sel], nan=unc),
-                "density_up": np.nan_to_num(up.density_raised_kg_m2[sel], nan=unc),
-                "weight": up.spectral_points[sel], "p_plants": up.p_plants[sel],
-                "class_id": up.class_id[sel], "hits": up.hits[sel],
-                "through": _beams(up.beam_through, sel), "stopped": _beams(up.beam_stopped, sel)}
-        inm, at = find_sorted(self._mk, new_keys)
-        ms_at = self._ms[at] if len(self._ms) else np.zeros(len(new_keys), np.int64)
-        am = inm.copy()
-        am[inm] = alive[ms_at[inm]]
-        inb, bt = find_sorted(self._bk, new_keys)
-        found = am | inb
-        slot = np.where(am, ms_at, self._bi[bt] if len(self._bk) else 0)
-        differs = np.zeros(len(new_keys), bool)  # re-observed voxels whose grid-relevant state changed
-        if found.any():  # re-observed voxels: overwritten in place
-            s = slot[found]
-            flip = (A["hits"][s] >= min_hits) != (vals["hits"][found] >= min_hits)
-            member.append(vals["ijk_"][found][flip].astype(np.int64))
-            sign.append(np.where(vals["hits"][found][flip] >= min_hits, 1, -1).astype(np.int8))
-            d = flip.copy()
-            for f in _CELL_FIELDS:
-                d |= A[f][s] != vals[f][found]
-            if self.beams_matter:
-                beams = np.zeros(len(s), bool)
-                for f in _BEAM_FIELDS:
-                    beams |= A[f][s] != vals[f][found]
-                d |= beams & (vals["density_up"][found] < 0)
-            differs[found] = d
-            for f, v in vals.items():
-                A[f][s] = v[found]
-        fresh = ~found
-        if fresh.any():  # new voxels: revive a dead main entry, else a new slot indexed by the buffer
-            member.append(vals["ijk_"][fresh][vals["hits"][fresh] >= min_hits].astype(np.int64))
-            sign.append(np.ones(len(member[-1]), np.int8))
-            rev = inm & ~am
-            if rev.any():
-                s = ms_at[rev]
-                for f, v in vals.items():
-                    A[f][s] = v[rev]
-                alive[s] = True
-            app = fresh & ~rev
-            k = int(app.sum())
-            if k:
-                s = self._slots.take(k)  # every field is written below: no zeroing
-                A, alive = self._a, self._alive  # growth replaces the arrays
-                A["keys"][s] = new_keys[app]
-                for f, v in vals.items():
-                    A[f][s] = v[app]
-                alive[s] = True
-                pos = np.searchsorted(self._bk, new_keys[app])
-                self._bk, self._bi = np.insert(self._bk, pos, new_keys[app]), np.insert(self._bi, pos, s)
-            self._live += int(fresh.sum())
-        if len(self._bk) > len(self._mk) // 8 or self._dead_entries() > (len(self._mk) + len(self._bk)) // 8:
-            self.compact()
-        self.last_membership_ijk = np.concatenate(member)
-        self.last_membership_sign = np.concatenate(sign)
-        self.last_presence_ijk = np.concatenate([vals["ijk_"][fresh].astype(np.int64), up.evicted_ijk.astype(np.int64)])
-        if everything:
-            return None
-        return np.concatenate([vals["ijk_"][fresh | differs].astype(np.int64), up.evicted_ijk.astype(np.int64)])
+from common.voxel_index import BIAS, column_bounds, column_keys, pack_ijk
+from services.grid_publisher.ground import GroundModel, GroundSettings, lowest_of_sorted
+from services.grid_publisher.ground_band import (
+    TILE_KEY,
+    band_floor,
+    band_of_sorted,
+    multiset_update,
+    tile_bands,
+)
+from services.grid_publisher.layers import GROUND_LAYERS, WorldLayers, empty_layers, terrain_layers
+from services.grid_publisher.voxel_store import VoxelStore
 
 
 @dataclass
@@ -360,7 +64,7 @@ class GridSettings:
     solid_kg_m2: float = 2400.0
     #: a column whose lowest voxel lies this far (m) or less above the tile's ground plane counts heights from it
     local_ground_m: float = 0.2
-    ground_tol_m: float | None = None  # fixed ground band (m); None: adaptive per tile, see ground_band()
+    ground_tol_m: float | None = None  # fixed ground band (m); None: adaptive per tile, see ground_band.tile_bands()
     max_ground_tol_m: float = 0.35     # cap of the adaptive band
     ground_refit_s: float = 2.0        # dirty ground tiles are queued for a refit at most this often (the ground changes slowly)
     ground_refit_tiles: int = 4        # ... and at most this many queued tiles, nearest the robot first, are refitted per build
@@ -369,65 +73,11 @@ class GridSettings:
     ground: GroundSettings = field(default_factory=GroundSettings)
 
 
-_CELL_LAYERS = ("density_kg_m2", "known", "classified", "max_height", "p_plants", "class")
-_GROUND_LAYERS = ("ground_z", "slope_deg", "step_m")  # from the ground model, not from the column's voxels  # computed from the column's voxels
-_TK = 1_000_003  # tile key = tx * _TK + ty
-
-
-class _WorldLayers:
-    """Per-cell layers on the world cell lattice (cell (R, C) covers x ∈ [C·res, +res), y ∈ [R·res, +res)),
-    dense over a box [r0, r0 + H) × [c0, c0 + W) that covers every voxel's cells and every ground tile;
-    cells outside the box are unknown (and have no ground)."""
-
-    def __init__(self, unknown_kg_m2: float):
-        self.unknown = unknown_kg_m2
-        self.r0 = self.c0 = 0
-        self.a = empty_layers(0, 0, unknown_kg_m2)
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        return self.a["known"].shape
-
-    def covers(self, rmin: int, rmax: int, cmin: int, cmax: int) -> bool:
-        H, W = self.shape
-        return H > 0 and rmin >= self.r0 and cmin >= self.c0 and rmax < self.r0 + H and cmax < self.c0 + W
-
-    def realloc(self, rmin: int, rmax: int, cmin: int, cmax: int, margin: int = 64) -> None:
-        """New box [rmin − margin, rmax + margin] × [cmin − margin, cmax + margin]; the overlap is kept."""
-        r0, c0 = rmin - margin, cmin - margin
-        H, W = rmax - rmin + 1 + 2 * margin, cmax - cmin + 1 + 2 * margin
-        new = self._copy_into(empty_layers(H, W, self.unknown), r0, c0)
-        self.a, self.r0, self.c0 = new, r0, c0
-
-    def _copy_into(self, dst: dict[str, np.ndarray], r0: int, c0: int) -> dict[str, np.ndarray]:
-        """Copy the overlap of this box into layers ``dst`` whose cell (0, 0) is world cell (r0, c0)."""
-        H, W = self.shape
-        dh, dw = next(iter(dst.values())).shape
-        rr0, rr1 = max(r0, self.r0), min(r0 + dh, self.r0 + H)
-        cc0, cc1 = max(c0, self.c0), min(c0 + dw, self.c0 + W)
-        if rr0 < rr1 and cc0 < cc1:
-            for k in dst:
-                dst[k][rr0 - r0:rr1 - r0, cc0 - c0:cc1 - c0] = self.a[k][rr0 - self.r0:rr1 - self.r0, cc0 - self.c0:cc1 - self.c0]
-        return dst
-
-    def flat_index(self, R: np.ndarray, C: np.ndarray) -> np.ndarray:
-        """Flat index into the box of cells (R, C); −1 outside."""
-        H, W = self.shape
-        r, c = R - self.r0, C - self.c0
-        ok = (r >= 0) & (r < H) & (c >= 0) & (c < W)
-        return np.where(ok, r * W + c, -1)
-
-    def crop(self, R0: int, C0: int, n: int, names: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
-        """The n × n cells from world cell (R0, C0): every layer held here, or ``names`` only."""
-        dst = empty_layers(n, n, self.unknown)
-        return self._copy_into({k: dst[k] for k in (names or self.a)}, R0, C0)
-
-
 class GridBuilder:
     """Keeps the voxel store and the ground model; ``build(robot_xy)`` makes the layers.
 
     Incremental (``settings.incremental``, the default): the per-cell layers live on the world cell
-    lattice (:class:`_WorldLayers`); a build recomputes only the cells of the voxel columns touched by
+    lattice (:class:`WorldLayers`); a build recomputes only the cells of the voxel columns touched by
     the MapUpdates applied since the last build, plus every cell of the tiles whose ground plane or
     ground band changed, and the robot-centred window is a crop of that state. The result equals
     :meth:`full_layers` (the window recomputed from all voxels) exactly — see tests/test_grid_incremental.py.
@@ -442,7 +92,7 @@ class GridBuilder:
         self._last_refit = -1e18
         self._refit_queue: set[tuple[int, int]] = set()  # dirty tiles due for a refit, a few per build
         # incremental state
-        self.world = _WorldLayers(self.s.unknown_kg_m2)
+        self.world = WorldLayers(self.s.unknown_kg_m2)
         self._rebuild = True                      # next build recomputes every cell
         self._dirty_cols: list[np.ndarray] = []   # (M, 2) voxel columns touched since the last build
         self._member_cols: list[np.ndarray] = []  # (M, 4) i, j, k, ±1: voxels that entered/left the kept set
@@ -476,9 +126,9 @@ class GridBuilder:
             return
         tx, ty = self.ground.tile_of((moved[:, 0] + 0.5) * vs, (moved[:, 1] + 0.5) * vs)
         if len(tx) < 100_000:
-            u = np.unique(tx * _TK + ty)  # a few tiles: the set is built from those, not per voxel
-            ux = (u + _TK // 2) // _TK
-            tiles = set(zip(ux.tolist(), (u - ux * _TK).tolist(), strict=True))
+            u = np.unique(tx * TILE_KEY + ty)  # a few tiles: the set is built from those, not per voxel
+            ux = (u + TILE_KEY // 2) // TILE_KEY
+            tiles = set(zip(ux.tolist(), (u - ux * TILE_KEY).tolist(), strict=True))
         else:
             tiles = None
         if tiles is None:
@@ -525,7 +175,7 @@ class GridBuilder:
         vs = self.store.voxel_size_m
         if self._all_dirty:
             ijk = self._all_ijk()
-            low = ijk[_lowest_of_sorted(ijk)]
+            low = ijk[lowest_of_sorted(ijk)]
             self.ground.refit((low + 0.5) * vs, None)
             self._all_dirty = False
             self._dirty, self._refit_queue = set(), set()
@@ -583,8 +233,8 @@ class GridBuilder:
                     a, b = c, d
             lo.append((i, a)), hi.append((i, b))
         lo_a, hi_a = np.array(lo, np.int64), np.array(hi, np.int64)
-        k_lo = pack_ijk(np.column_stack([lo_a, np.full(len(lo_a), -_LIM)]))
-        k_hi = pack_ijk(np.column_stack([hi_a, np.full(len(hi_a), _LIM - 1)]))
+        k_lo = pack_ijk(np.column_stack([lo_a, np.full(len(lo_a), -BIAS)]))
+        k_hi = pack_ijk(np.column_stack([hi_a, np.full(len(hi_a), BIAS - 1)]))
         return self.store.col("ijk_")[self.store.range_slots(k_lo, k_hi)]
 
     def _refit_tiles(self, ijk: np.ndarray, tiles: set[tuple[int, int]]) -> None:
@@ -599,13 +249,8 @@ class GridBuilder:
         m = np.zeros(len(ijk), bool)
         m[ok] = lut[ix[ok], iy[ok]]
         sub = ijk[m]
-        low = sub[_lowest_of_sorted(sub)]
+        low = sub[lowest_of_sorted(sub)]
         self.ground.refit((low + 0.5) * vs, tiles)
-
-    def origin_for(self, robot_xy: np.ndarray) -> tuple[np.ndarray, int]:
-        """Grid origin (snapped to the resolution lattice) and side in cells for a robot position."""
-        origin, n, _ = self._window(robot_xy)
-        return origin, n
 
     def _window(self, robot_xy: np.ndarray) -> tuple[np.ndarray, int, np.ndarray]:
         """(origin_xy, side in cells, world cell (col, row) of the window's cell (0, 0))."""
@@ -630,7 +275,7 @@ class GridBuilder:
     def _tile_keys(self, R: np.ndarray, C: np.ndarray) -> np.ndarray:
         res = self.s.resolution_m
         tx, ty = self.ground.tile_of((C + 0.5) * res, (R + 0.5) * res)
-        return tx * _TK + ty
+        return tx * TILE_KEY + ty
 
     def _ground_at(self, R: np.ndarray, C: np.ndarray) -> np.ndarray:
         """Ground z (float32, as in the ground_z layer) at the centres of cells (R, C)."""
@@ -645,7 +290,7 @@ class GridBuilder:
     def _reduce(self, cell: np.ndarray, ncell: int, v: np.ndarray, h: np.ndarray, tol: np.ndarray) -> dict[str, np.ndarray]:
         """Per cell (index ``cell`` < ``ncell``) of its pairs: the layers of docs/design.md §1.6 (flat arrays)."""
         s, st, vs = self.s, self.store, self.store.voxel_size_m
-        flat = {k: a.reshape(-1) for k, a in empty_layers(1, ncell, s.unknown_kg_m2).items() if k not in _GROUND_LAYERS}
+        flat = {k: a.reshape(-1) for k, a in empty_layers(1, ncell, s.unknown_kg_m2).items() if k not in GROUND_LAYERS}
         # the column's own ground: where its lowest voxel sits above the tile's plane by up to
         # ``local_ground_m`` (the plane of a 5 m tile runs under a bump, a track's camber, the strip
         # the low beams see thick at close range), heights count from that voxel instead
@@ -745,7 +390,7 @@ class GridBuilder:
 
     def _band_of(self, h: np.ndarray, tkey: np.ndarray) -> np.ndarray:
         """Ground band per pair from the pairs of whole tiles (see :func:`tile_bands`)."""
-        uk, band, inv = tile_bands(h, tkey, self.store.voxel_size_m, self.s)
+        uk, band, inv = tile_bands(h, tkey, self.store.voxel_size_m, self.s.ground_tol_m, self.s.max_ground_tol_m)
         return band[inv]
 
     # --- the incremental build ------------------------------------------------------------------
@@ -757,7 +402,7 @@ class GridBuilder:
             origin, n, _ = self._window(robot_xy)
             return origin, empty_layers(n, n, self.s.unknown_kg_m2)
         self._refit_ground(robot_xy)
-        changed_tiles = {t[0] * _TK + t[1] for t in self.ground.take_changed()}
+        changed_tiles = {t[0] * TILE_KEY + t[1] for t in self.ground.take_changed()}
         if not self.s.incremental:
             return self.full_layers(robot_xy)
         origin, n, K = self._window(robot_xy)
@@ -773,7 +418,7 @@ class GridBuilder:
     def _all_active(self) -> list[int]:
         tx0, tx1, ty0, ty1 = self._act
         tx, ty = np.meshgrid(np.arange(tx0, tx1 + 1), np.arange(ty0, ty1 + 1), indexing="ij")
-        return (tx.ravel() * _TK + ty.ravel()).tolist()
+        return (tx.ravel() * TILE_KEY + ty.ravel()).tolist()
 
     def _in_active(self, R: np.ndarray, C: np.ndarray) -> np.ndarray:
         tx0, tx1, ty0, ty1 = self._act
@@ -794,15 +439,15 @@ class GridBuilder:
                            int(np.floor(act[0] * T / res)) - 1, int(np.ceil((act[1] + 1) * T / res)) + 1, margin=0)
         self._gz_version = -1
         tx, ty = np.meshgrid(np.arange(act[0], act[1] + 1), np.arange(act[2], act[3] + 1), indexing="ij")
-        keys = set((tx.ravel() * _TK + ty.ravel()).tolist())
+        keys = set((tx.ravel() * TILE_KEY + ty.ravel()).tolist())
         if old is not None:
             ox, oy = np.meshgrid(np.arange(old[0], old[1] + 1), np.arange(old[2], old[3] + 1), indexing="ij")
-            keys -= set((ox.ravel() * _TK + oy.ravel()).tolist())
+            keys -= set((ox.ravel() * TILE_KEY + oy.ravel()).tolist())
         self._act = act
         tx0, tx1, ty0, ty1 = act
         for t in list(self._band):  # bands of tiles no longer active are forgotten
-            x = (t + _TK // 2) // _TK
-            y = t - x * _TK
+            x = (t + TILE_KEY // 2) // TILE_KEY
+            y = t - x * TILE_KEY
             if not (tx0 <= x <= tx1 and ty0 <= y <= ty1):
                 del self._band[t]
         return keys
@@ -858,10 +503,9 @@ class GridBuilder:
         """Slots (key order; :meth:`VoxelStore.col`) of the stored voxels of the unique (i, j) columns ``cols``."""
         if not len(cols):
             return np.zeros(0, np.int64)
-        ck = ((cols[:, 0].astype(np.int64) + _OFF) << 21) | (cols[:, 1].astype(np.int64) + _OFF)
+        ck = column_keys(cols)
         ck = np.sort(ck) if unique else np.unique(ck)
-        lo = ck << 21
-        return self.store.range_slots(lo, lo | ((1 << 21) - 1))
+        return self.store.range_slots(*column_bounds(ck))
 
     def _voxel_cols_of_cells(self, R: np.ndarray, C: np.ndarray) -> np.ndarray:
         """(M, 2) voxel columns (i, j) whose xy squares may put a pair in the cells (R, C) (a superset)."""
@@ -888,8 +532,8 @@ class GridBuilder:
         if not len(tkeys):
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
         res, T = self.s.resolution_m, self.s.ground.tile_m
-        tx = np.floor_divide(tkeys + (_TK // 2), _TK)
-        ty = tkeys - tx * _TK
+        tx = np.floor_divide(tkeys + (TILE_KEY // 2), TILE_KEY)
+        ty = tkeys - tx * TILE_KEY
         m = int(np.ceil(T / res)) + 3
         d = np.arange(m)
         C = (np.floor(tx * T / res).astype(np.int64) - 1)[:, None, None] + d[None, :, None]
@@ -926,7 +570,7 @@ class GridBuilder:
         x0, y0 = int(tx.min()), int(ty.min())
         lut = np.full((int(tx.max()) - x0 + 1, int(ty.max()) - y0 + 1), floor)
         for t, b in self._band.items():
-            i, j = (t + _TK // 2) // _TK - x0, t - ((t + _TK // 2) // _TK) * _TK - y0
+            i, j = (t + TILE_KEY // 2) // TILE_KEY - x0, t - ((t + TILE_KEY // 2) // TILE_KEY) * TILE_KEY - y0
             if 0 <= i < lut.shape[0] and 0 <= j < lut.shape[1]:
                 lut[i, j] = b
         return lut[tx - x0, ty - y0]
@@ -934,11 +578,11 @@ class GridBuilder:
     def _update_state(self, changed_tiles: set[int], K: np.ndarray, n: int) -> None:
         st, world = self.store, self.world
         vs, res = st.voxel_size_m, self.s.resolution_m
-        floor = 0.6 * vs + 0.05
+        floor = band_floor(vs)
         adaptive = self.s.ground_tol_m is None
         if self._rebuild:
             self._act = None
-            self.world = world = _WorldLayers(self.s.unknown_kg_m2)
+            self.world = world = WorldLayers(self.s.unknown_kg_m2)
             self._band = {}
             self._rebuild_bands = True
         entering = self._set_active(self._active_for(K, n))
@@ -946,8 +590,8 @@ class GridBuilder:
         n_act = (tx1 - tx0 + 1) * (ty1 - ty0 + 1)
 
         def active_keys(keys):
-            x = (keys + _TK // 2) // _TK
-            y = keys - x * _TK
+            x = (keys + TILE_KEY // 2) // TILE_KEY
+            y = keys - x * TILE_KEY
             return keys[(x >= tx0) & (x <= tx1) & (y >= ty0) & (y <= ty1)]
         changed = set(active_keys(np.array(sorted(changed_tiles), np.int64)).tolist())
         self._refresh_ground_z(changed)
@@ -1002,12 +646,12 @@ class GridBuilder:
                     for a, b in zip(starts, ends, strict=True):  # one merge per tile, not per voxel
                         t = int(ks[a])
                         o = order[a:b]
-                        got = _multiset_update(self._near[t], h[o], MR[o], MC[o], mkey[o], msign[o])
+                        got = multiset_update(self._near[t], h[o], MR[o], MC[o], mkey[o], msign[o])
                         if got is None:  # an ambiguous removal: fetch the tile's pairs again
                             refetch.add(t)
                             continue
                         self._near[t] = got
-                        b_new, b_old = _band_of_sorted(got[0], vs, self.s), self._band.get(t, floor)
+                        b_new, b_old = band_of_sorted(got[0], vs, self.s.max_ground_tol_m), self._band.get(t, floor)
                         if b_new != b_old:
                             moved[t] = (min(b_new, b_old), max(b_new, b_old))
                         self._band[t] = b_new
@@ -1031,7 +675,7 @@ class GridBuilder:
                 for t in refetch:
                     got = got_t.get(t, empty)
                     self._near[t] = got
-                    b_new, b_old = _band_of_sorted(got[0], vs, self.s), self._band.get(t, floor)
+                    b_new, b_old = band_of_sorted(got[0], vs, self.s.max_ground_tol_m), self._band.get(t, floor)
                     if t not in full and b_new != b_old:
                         moved[t] = (min(b_new, b_old), max(b_new, b_old))
                     self._band[t] = b_new
@@ -1072,152 +716,3 @@ def solid_columns(cell: np.ndarray, through: np.ndarray, stopped: np.ndarray, nc
     t = np.bincount(cell, np.asarray(through, np.float64), ncell)
     p = np.bincount(cell, np.asarray(stopped, np.float64), ncell)
     return (p >= min_beams) & (t <= max_permeability * (t + p))
-
-
-def _beams(a: np.ndarray | None, sel: np.ndarray) -> np.ndarray:
-    """A MapUpdate's optional per-voxel beam counts at ``sel`` (zeros when it carries none)."""
-    return np.zeros(len(sel), np.uint32) if a is None else np.asarray(a, np.uint32)[sel]
-
-
-def _multiset_update(near: tuple[np.ndarray, ...], h: np.ndarray, R: np.ndarray, C: np.ndarray, key: np.ndarray,
-                     sign: np.ndarray) -> tuple[np.ndarray, ...] | None:
-    """A tile's near-ground pairs (h ascending, R, C, voxel key) with pairs added (sign +1) and
-    removed (−1); None when a removal is ambiguous (ties in h, repeated removals): refetch then."""
-    hs, Rs, Cs, Ks = near
-    add, rm = sign > 0, sign < 0
-    if add.any():
-        # what np.insert(a, searchsorted(hs, new, "right"), new) gives, with the positions worked out
-        # once for the four arrays instead of in each of four np.insert calls (~46 tiles per build)
-        o = np.flatnonzero(add)[np.argsort(h[add], kind="stable")]
-        dest, old = merge_positions(hs, h[o], side_first=False)
-        hs, Rs, Cs, Ks = (merged(a, v[o], dest, old) for a, v in ((hs, h), (Rs, R), (Cs, C), (Ks, key)))
-    if rm.any():
-        rh = h[rm]
-        pos = np.searchsorted(hs, rh, "left")
-        if len(np.unique(pos)) != len(pos) or (pos >= len(hs)).any():
-            return None
-        if not (np.array_equal(hs[pos], rh) and np.array_equal(Ks[pos], key[rm]) and np.array_equal(Rs[pos], R[rm])
-                and np.array_equal(Cs[pos], C[rm])):
-            return None
-        kept = np.ones(len(hs), bool)
-        kept[pos] = False
-        hs, Rs, Cs, Ks = hs[kept], Rs[kept], Cs[kept], Ks[kept]
-    return hs, Rs, Cs, Ks
-
-
-def _band_of_sorted(hs: np.ndarray, voxel_size_m: float, s: GridSettings) -> float:
-    """The band of one tile from its near-ground pair heights (ascending) — :func:`tile_bands`' formula."""
-    floor = 0.6 * voxel_size_m + 0.05
-    cap = max(floor, s.max_ground_tol_m)
-    hs = hs[: np.searchsorted(hs, cap, "right")]  # the multiset reaches local_ground_m higher: not the band's
-    if len(hs) < 20:
-        return floor
-    return _band_from_sorted(hs, floor, cap)
-
-
-def _band_from_sorted(hs: np.ndarray, floor: float, cap: float) -> float:
-    """``clip(median + 95th percentile of (median − h) over h < median, floor, cap)`` of ascending
-    heights ``hs`` (≥ 1), read off the sorted array: the same float64 arithmetic as ``np.median`` and
-    ``np.percentile(…, 95)`` (linear method), without their partition and per-call overhead, paid
-    for every tile a MapUpdate touches (docs/benchmarks.md §9)."""
-    n = len(hs)
-    m = n // 2
-    centre = float(hs[m]) if n % 2 else (float(hs[m - 1]) + float(hs[m])) / 2.0
-    j = int(np.searchsorted(hs, centre, "left"))  # hs[:j] < centre; centre − hs[j-1-k] ascends with k
-    spread = 0.0
-    if j:
-        v = (j - 1) * 0.95
-        i0 = math.floor(v)
-        if v >= j - 1:
-            spread = centre - float(hs[0])
-        else:
-            a, b = centre - float(hs[j - 1 - i0]), centre - float(hs[j - 2 - i0])
-            g = v - i0
-            d = b - a
-            spread = a + d * g if g < 0.5 else b - d * (1 - g)
-    return float(np.clip(centre + spread, floor, cap))
-
-
-def _lowest_of_sorted(ijk: np.ndarray) -> np.ndarray:
-    """Index of the lowest voxel of every (i, j) column of voxels in key order (i, j, k ascending):
-    the first of each column's run — what ``ground.lowest_per_column`` gives, without its sort."""
-    if not len(ijk):
-        return np.zeros(0, np.int64)
-    first = np.ones(len(ijk), bool)
-    first[1:] = (ijk[1:, 0] != ijk[:-1, 0]) | (ijk[1:, 1] != ijk[:-1, 1])
-    return np.flatnonzero(first)
-
-
-def tile_bands(h: np.ndarray, tkey: np.ndarray, voxel_size_m: float, s: GridSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(unique tile keys, band per tile, index of each pair's tile) — see :func:`ground_band`."""
-    uk, inv = np.unique(tkey, return_inverse=True)
-    floor = 0.6 * voxel_size_m + 0.05
-    if s.ground_tol_m is not None:
-        return uk, np.full(len(uk), float(s.ground_tol_m)), inv
-    cap = max(floor, s.max_ground_tol_m)
-    band = np.full(len(uk), floor)
-    near = np.isfinite(h) & (np.abs(h) <= cap)
-    if not near.any():
-        return uk, band, inv
-    ki = inv[near]
-    order = np.argsort(ki, kind="stable")
-    ks, hs = ki[order], h[near][order]
-    starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
-    ends = np.r_[starts[1:], len(ks)]
-    for a, b in zip(starts, ends, strict=True):
-        if b - a < 20:
-            continue
-        band[ks[a]] = _band_from_sorted(np.sort(hs[a:b]), floor, cap)
-    return uk, band, inv
-
-
-def ground_band(h: np.ndarray, tiles: tuple[np.ndarray, np.ndarray], voxel_size_m: float, s: GridSettings) -> np.ndarray:
-    """Height above the ground plane (m) up to which a voxel centre is ground, per voxel.
-
-    Fixed ``s.ground_tol_m`` when set. Otherwise per tile: the ground layer of a map built from
-    drifting poses is a few voxels thick and the plane (fitted on the lowest points) sits near its
-    bottom. The layer's centre is the median height of the voxels within ``±max_ground_tol_m`` of
-    the plane; nothing lies below the ground, so the spread under the centre (95th percentile)
-    mirrored above it gives the band's top: centre + spread, at least 0.6·voxel + 5 cm and at most
-    ``s.max_ground_tol_m``. One percentile per tile (a loop over tiles, not voxels). The grid builds
-    pass the pairs of whole tiles, so a tile's band does not depend on where the window cuts it.
-    """
-    tx, ty = tiles
-    _, band, inv = tile_bands(h, np.asarray(tx) * _TK + np.asarray(ty), voxel_size_m, s)
-    return band[inv]
-
-
-def terrain_layers(ground_z_ring: np.ndarray, resolution_m: float) -> dict[str, np.ndarray]:
-    """``slope_deg`` (degrees from level, central differences) and ``step_m`` (largest |Δ ground_z| to
-    a 4-neighbour, m) of the n × n window from its ground_z with a one-cell ring round it
-    ((n+2) × (n+2), m, NaN without ground): the same ground model as ``ground_z``, so a tile border
-    where two planes disagree shows as a step. NaN where a value needs a cell without ground."""
-    g = np.asarray(ground_z_ring, np.float32)  # (n+2, n+2, ...): trailing axes are independent windows
-    c = g[1:-1, 1:-1]
-    with np.errstate(invalid="ignore"):
-        dzdx = (g[1:-1, 2:] - g[1:-1, :-2]) / np.float32(2 * resolution_m)
-        dzdy = (g[2:, 1:-1] - g[:-2, 1:-1]) / np.float32(2 * resolution_m)
-        slope = np.degrees(np.arctan(np.hypot(dzdx, dzdy))).astype(np.float32)
-        step = np.maximum(np.maximum(np.abs(g[1:-1, 2:] - c), np.abs(g[1:-1, :-2] - c)),
-                          np.maximum(np.abs(g[2:, 1:-1] - c), np.abs(g[:-2, 1:-1] - c)))
-    return {"slope_deg": slope, "step_m": step.astype(np.float32)}
-
-
-def empty_layers(rows: int, cols: int, unknown_kg_m2: float) -> dict[str, np.ndarray]:
-    """Layers of a grid that has seen nothing: density = unknown, known = 0, the rest NaN / −1."""
-    return {
-        "density_kg_m2": np.full((rows, cols), unknown_kg_m2, np.float32),
-        "known": np.zeros((rows, cols), np.float32),
-        "classified": np.zeros((rows, cols), np.float32),
-        "ground_z": np.full((rows, cols), np.nan, np.float32),
-        "slope_deg": np.full((rows, cols), np.nan, np.float32),
-        "step_m": np.full((rows, cols), np.nan, np.float32),
-        "max_height": np.full((rows, cols), np.nan, np.float32),
-        "p_plants": np.full((rows, cols), np.nan, np.float32),
-        "class": np.full((rows, cols), -1.0, np.float32),
-    }
-
-
-#: value of each layer for cells outside a grid (windows that reach past it)
-def fill_value(layer: str, unknown_kg_m2: float) -> float:
-    return {"density_kg_m2": unknown_kg_m2, "known": 0.0, "classified": 0.0, "class": -1.0}.get(layer, float("nan"))

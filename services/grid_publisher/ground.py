@@ -39,6 +39,16 @@ def lowest_per_column(ijk: np.ndarray) -> np.ndarray:
     return order[first]
 
 
+def lowest_of_sorted(ijk: np.ndarray) -> np.ndarray:
+    """Index of the lowest voxel of every (i, j) column of voxels in key order (i, j, k ascending):
+    the first of each column's run — what :func:`lowest_per_column` gives, without its sort."""
+    if not len(ijk):
+        return np.zeros(0, np.int64)
+    first = np.ones(len(ijk), bool)
+    first[1:] = (ijk[1:, 0] != ijk[:-1, 0]) | (ijk[1:, 1] != ijk[:-1, 1])
+    return np.flatnonzero(first)
+
+
 #: at most this many points score the RANSAC candidates (:func:`fit_plane`)
 SCORE_POINTS = 256
 

@@ -45,8 +45,9 @@ from common.geometry import yaw_of
 from common.options import settings_from
 from common.service import Input, Output, QueryError, Service
 from services.grid_publisher.footprint import FootprintTrail
-from services.grid_publisher.grid import LAYERS, GridBuilder, GridSettings, fill_value
+from services.grid_publisher.grid import GridBuilder, GridSettings
 from services.grid_publisher.ground import GroundSettings
+from services.grid_publisher.layers import LAYERS, fill_value
 from services.grid_publisher.options import Options
 
 ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
