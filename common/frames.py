@@ -223,7 +223,11 @@ class DensityCloud(Frame):
 class MapUpdate(Frame):
     """Voxels changed since the last update (``full`` = the whole map), world frame.
 
-    Voxel ``ijk`` covers ``[ijk*voxel_size_m, (ijk+1)*voxel_size_m)`` in world metres.
+    Voxel ``ijk`` covers ``[ijk*voxel_size_m, (ijk+1)*voxel_size_m)`` in world metres. The map
+    keeper sends ``ijk`` unique and in key order (i, then j, then k ascending: the order of
+    :func:`common.voxel_index.pack_ijk` keys, its index's), and ``evicted_ijk`` likewise; the grid
+    publisher takes them as sent (one pass checks the order; only an update built otherwise, by
+    hand, is sorted there, the last occurrence of a voxel winning).
     ``density_kg_m2`` is the voxel's expected mass density from its spectral evidence (kg/m², Eq. 4
     over its summed class probabilities; NaN where no point with a spectrum reached it:
     *unclassified*), ``density_raised_kg_m2`` the same without the ground-surface classes

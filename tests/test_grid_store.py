@@ -67,7 +67,7 @@ def test_the_buffered_store_equals_a_dictionary_over_random_updates_evictions_an
         reused += 0 < len(st._slots.free) < free_before  # new voxels took the slots of evicted ones
         ref = apply_to_model({} if full else ref, up, ijk, ev)
         seen = np.concatenate([seen, ijk])[-5000:]
-        merged_states += not len(st._bk) and not st._dead_entries()
+        merged_states += not len(st.index.side_keys) and not st._dead_entries()
         # read without merging: the live slots in key order
         slots = st.key_order()
         keys = st.col("keys")[slots]

@@ -10,8 +10,7 @@ import numpy as np
 from common.codec import FrameError
 from common.frames import MapUpdate
 from common.slot_columns import SlotColumns
-from common.sorted_keys import concat_ranges, find_sorted, merge_positions, merged, range_bounds
-from common.voxel_index import BIAS, pack_ijk
+from common.voxel_index import BIAS, SortedIndex, pack_ijk
 
 # the voxel fields a cell's layers are made of (with ijk and the min_hits membership): a re-observed
 # voxel whose fields here did not change (only its hits / last_seen / mean density did) changes no cell
@@ -28,10 +27,11 @@ class VoxelStore:
 
     Storage (so that applying an update costs O(update · log map), amortised, not O(map)): the
     attribute arrays are indexed by *slot*, and a voxel keeps its slot while it lives (but for a
-    re-layout, below). A sorted key index finds the slots: a *main* run (``_mk`` keys,
-    ``_ms`` slots) plus a small sorted side buffer of new keys (``_bk``, ``_bi``). Evicted voxels of
-    the main run stay in it as dead entries (``_alive`` False), and re-inserting such a key revives
-    its slot; evicted buffer keys leave the buffer. When the buffer exceeds 1/8 of the main run, or
+    re-layout, below). The sorted key index shared with the map keeper
+    (:class:`common.voxel_index.SortedIndex`, :attr:`index`) finds the slots: a *main* run plus a
+    small sorted side buffer of new keys. Evicted voxels of the main run stay in it as dead entries
+    (``_alive`` False), and re-inserting such a key revives its slot; evicted buffer keys leave the
+    buffer. When the buffer exceeds 1/8 of the main run, or
     the dead entries 1/8 of all, the index is rebuilt from the live voxels (one sorted run) and the
     dead slots go to a free list that new voxels take first; only every ``RELAYOUT_EVERY``-th merge
     also rebuilds the attribute arrays in key order (:meth:`compact`). Doing that at every merge
@@ -69,10 +69,8 @@ class VoxelStore:
         self._slots = SlotColumns(self._DTYPES | {"alive": (bool, ())}, self.RESERVE)
         self._a = self._slots.cols         # the same dict until the next clear (growth replaces its arrays)
         self._live = 0                     # live voxels
-        self._mk = np.zeros(0, np.int64)   # main index: sorted keys (dead entries included) ...
-        self._ms = np.zeros(0, np.int64)   # ... and their slots
-        self._bk = np.zeros(0, np.int64)   # side buffer: sorted new keys (all live) ...
-        self._bi = np.zeros(0, np.int64)   # ... and their slots
+        #: key -> slot: the main run (dead entries included) and the side buffer of new keys (all live)
+        self.index = SortedIndex(np.int64)
         self._merges = 0
         self._scratch = np.zeros(0, np.uint8)  # the re-layout's gather buffer, kept for the next one
 
@@ -89,7 +87,7 @@ class VoxelStore:
         return self._a["alive"]
 
     def _dead_entries(self) -> int:
-        return len(self._mk) + len(self._bk) - self._live
+        return len(self.index) - self._live
 
     def col(self, name: str) -> np.ndarray:
         """Physical array ``name`` (slots [0, _n), dead and free ones included; no merge)."""
@@ -99,32 +97,14 @@ class VoxelStore:
         """(M, 3) ijk of the live voxels in slot order (no merge, no sort)."""
         return self._a["ijk_"][:self._n][self._alive[:self._n]]
 
-    def _main_live(self) -> tuple[np.ndarray, np.ndarray]:
-        """(keys, slots) of the live entries of the main run, in key order."""
-        if not self._dead_entries():
-            return self._mk, self._ms
-        ok = self._alive[self._ms]
-        return self._mk[ok], self._ms[ok]
-
     def key_order(self) -> np.ndarray:
         """Slots of the live voxels in key order (a merge of the main run and the buffer; O(map))."""
-        mk, ms = self._main_live()
-        if not len(self._bk):
-            return ms
-        return merged(ms, self._bi, *merge_positions(mk, self._bk))
+        ix = self.index
+        return ix.slots_in_key_order(self._alive[ix.main_slots] if self._dead_entries() else None)
 
     def range_slots(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         """Slots of the live voxels with lo[q] ≤ key ≤ hi[q] for the disjoint sorted ranges q, in key order."""
-        parts = []
-        for keys, slots in ((self._mk, self._ms), (self._bk, self._bi)):
-            idx = concat_ranges(*range_bounds(keys, lo, hi))
-            if len(idx):
-                parts.append(slots[idx])
-        if not parts:
-            return np.zeros(0, np.int64)
-        idx = np.concatenate(parts)
-        if len(parts) > 1:
-            idx = idx[np.argsort(self._a["keys"][idx], kind="stable")]
+        idx = self.index.range_slots(lo, hi)
         return idx[self._alive[idx]] if self._dead_entries() else idx
 
     #: every this many merges also lays the attributes out in key order again (see :meth:`compact`)
@@ -140,7 +120,7 @@ class VoxelStore:
         key-ordered slots: without it, free-slot reuse scattered them and the builds took more CPU.
         The gather goes in place through one kept scratch buffer (into new arrays it costs about
         twice as much, most of it first touches of their fresh pages; docs/benchmarks.md §9)."""
-        if not len(self._bk) and not self._dead_entries():
+        if not len(self.index.side_keys) and not self._dead_entries():
             return
         order = self.key_order()
         self._merges += 1
@@ -161,16 +141,14 @@ class VoxelStore:
             self._alive[n:self._n] = False  # beyond _n nothing was ever written (the reserve stays untouched)
             self._slots.reset(n)
             self._live = n
-            self._mk, self._ms = self._a["keys"][:n].copy(), np.arange(n)
+            self.index.set_main(self._a["keys"][:n].copy(), np.arange(n))
         else:
-            self._mk, self._ms = self._a["keys"][order], order
+            self.index.set_main(self._a["keys"][order], order)
             self._slots.reset(self._n, free=np.flatnonzero(~self._alive[:self._n]))  # the dead slots
-        self._bk = np.zeros(0, np.int64)
-        self._bi = np.zeros(0, np.int64)
 
     def _sorted(self, name: str) -> np.ndarray:
         self.compact()
-        return self._a[name][self._ms]
+        return self._a[name][self.index.main_slots]
 
     keys = property(lambda self: self._sorted("keys"))
     ijk_ = property(lambda self: self._sorted("ijk_"))
@@ -208,25 +186,25 @@ class VoxelStore:
         if up.class_names:
             self.class_names = list(up.class_names)
         new_keys = pack_ijk(up.ijk)
-        # last occurrence wins inside one update
-        order = np.argsort(new_keys, kind="stable")
-        sk = new_keys[order]
-        last = np.r_[sk[1:] != sk[:-1], True] if len(sk) else np.zeros(0, bool)
-        sel = order[last]
-        new_keys = new_keys[sel]
+        if len(new_keys) < 2 or bool((new_keys[1:] > new_keys[:-1]).all()):
+            sel: slice | np.ndarray = slice(None)  # in key order and unique, as the keeper sends them: no sort
+        else:  # a hand-built update: sorted here, the last occurrence of a voxel winning
+            order = np.argsort(new_keys, kind="stable")
+            sk = new_keys[order]
+            sel = order[np.r_[sk[1:] != sk[:-1], True]]
+            new_keys = new_keys[sel]
         if up.full:
             self.clear()
             everything = True
-        A, alive = self._a, self._alive
+        A, alive, ix = self._a, self._alive, self.index
         ev = pack_ijk(up.evicted_ijk) if len(up.evicted_ijk) else np.zeros(0, np.int64)
         member, sign = [np.zeros((0, 3), np.int64)], [np.zeros(0, np.int8)]
         if len(ev) and self._live:  # evictions: dead entries (main run) / out of the buffer
-            in_m, pm = find_sorted(self._mk, ev)
-            hm = self._ms[np.unique(pm[in_m])]
+            in_m, pm, in_b, pb = ix.find(ev)
+            hm = ix.main_slots[np.unique(pm[in_m])]
             hm = hm[alive[hm]]
-            in_b, pb = find_sorted(self._bk, ev)
             hb = np.unique(pb[in_b])
-            hit = np.concatenate([hm, self._bi[hb]])
+            hit = np.concatenate([hm, ix.side_slots[hb]])
             if len(hit):
                 if len(hm) and len(hb):
                     hit = hit[np.argsort(A["keys"][hit], kind="stable")]
@@ -234,21 +212,20 @@ class VoxelStore:
                 sign.append(np.full(len(member[-1]), -1, np.int8))
                 alive[hit] = False
                 self._live -= len(hit)
-                if len(hb):
-                    self._bk, self._bi = np.delete(self._bk, hb), np.delete(self._bi, hb)
+                ix.delete(np.zeros(0, np.int64), hb)
         unc = np.float32(UNCLASSIFIED)
         vals = {"ijk_": up.ijk[sel].astype(np.int32), "density": np.nan_to_num(up.density_kg_m2[sel], nan=unc),
                 "density_up": np.nan_to_num(up.density_raised_kg_m2[sel], nan=unc),
                 "weight": up.spectral_points[sel], "p_plants": up.p_plants[sel],
                 "class_id": up.class_id[sel], "hits": up.hits[sel],
-                "through": _beams(up.beam_through, sel), "stopped": _beams(up.beam_stopped, sel)}
-        inm, at = find_sorted(self._mk, new_keys)
-        ms_at = self._ms[at] if len(self._ms) else np.zeros(len(new_keys), np.int64)
+                "through": _beams(up.beam_through, sel, len(new_keys)),
+                "stopped": _beams(up.beam_stopped, sel, len(new_keys))}
+        inm, at, inb, bt = ix.find(new_keys)
+        ms_at = ix.main_slots[at] if len(ix.main_slots) else np.zeros(len(new_keys), np.int64)
         am = inm.copy()
         am[inm] = alive[ms_at[inm]]
-        inb, bt = find_sorted(self._bk, new_keys)
         found = am | inb
-        slot = np.where(am, ms_at, self._bi[bt] if len(self._bk) else 0)
+        slot = np.where(am, ms_at, ix.side_slots[bt] if len(ix.side_keys) else 0)
         differs = np.zeros(len(new_keys), bool)  # re-observed voxels whose grid-relevant state changed
         if found.any():  # re-observed voxels: overwritten in place
             s = slot[found]
@@ -285,10 +262,9 @@ class VoxelStore:
                 for f, v in vals.items():
                     A[f][s] = v[app]
                 alive[s] = True
-                pos = np.searchsorted(self._bk, new_keys[app])
-                self._bk, self._bi = np.insert(self._bk, pos, new_keys[app]), np.insert(self._bi, pos, s)
+                ix.insert(new_keys[app], s)
             self._live += int(fresh.sum())
-        if len(self._bk) > len(self._mk) // 8 or self._dead_entries() > (len(self._mk) + len(self._bk)) // 8:
+        if len(ix.side_keys) > len(ix.main_keys) // 8 or self._dead_entries() > len(ix) // 8:
             self.compact()
         self.last_membership_ijk = np.concatenate(member)
         self.last_membership_sign = np.concatenate(sign)
@@ -298,6 +274,6 @@ class VoxelStore:
         return np.concatenate([vals["ijk_"][fresh | differs].astype(np.int64), up.evicted_ijk.astype(np.int64)])
 
 
-def _beams(a: np.ndarray | None, sel: np.ndarray) -> np.ndarray:
-    """A MapUpdate's optional per-voxel beam counts at ``sel`` (zeros when it carries none)."""
-    return np.zeros(len(sel), np.uint32) if a is None else np.asarray(a, np.uint32)[sel]
+def _beams(a: np.ndarray | None, sel: slice | np.ndarray, n: int) -> np.ndarray:
+    """A MapUpdate's optional per-voxel beam counts at ``sel`` (``n`` of them; zeros when it carries none)."""
+    return np.zeros(n, np.uint32) if a is None else np.asarray(a, np.uint32)[sel]
