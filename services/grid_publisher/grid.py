@@ -101,7 +101,6 @@ class GridBuilder:
         self._band: dict[int, float] = {}         # tile key -> ground band (m)
         self._rebuild_bands = True
         self._gz_version = -1
-        self._rebuild_bands = True
         self.cells_recomputed = 0                 # cells recomputed by the last build (all cells on a rebuild)
 
     def apply(self, up: MapUpdate) -> None:
@@ -576,134 +575,192 @@ class GridBuilder:
         return lut[tx - x0, ty - y0]
 
     def _update_state(self, changed_tiles: set[int], K: np.ndarray, n: int) -> None:
-        st, world = self.store, self.world
-        vs, res = st.voxel_size_m, self.s.resolution_m
-        floor = band_floor(vs)
-        adaptive = self.s.ground_tol_m is None
+        """One incremental build for the window of ``n`` cells at world cell ``K``: the active tiles
+        follow the window, ground_z follows the planes that changed (``changed_tiles``, tile keys),
+        and the cells that can have changed are recomputed — those of the voxel columns touched
+        since the last build, every cell of the tiles that entered or whose plane changed, and the
+        cells a moved ground band passes (:meth:`_update_bands`)."""
         if self._rebuild:
-            self._act = None
-            self.world = world = WorldLayers(self.s.unknown_kg_m2)
-            self._band = {}
-            self._rebuild_bands = True
+            self._reset_world()
         entering = self._set_active(self._active_for(K, n))
-        tx0, tx1, ty0, ty1 = self._act
-        n_act = (tx1 - tx0 + 1) * (ty1 - ty0 + 1)
-
-        def active_keys(keys):
-            x = (keys + TILE_KEY // 2) // TILE_KEY
-            y = keys - x * TILE_KEY
-            return keys[(x >= tx0) & (x <= tx1) & (y >= ty0) & (y <= ty1)]
-        changed = set(active_keys(np.array(sorted(changed_tiles), np.int64)).tolist())
+        changed = set(self._active_keys(np.array(sorted(changed_tiles), np.int64)).tolist())
         self._refresh_ground_z(changed)
-        gz = world.a["ground_z"].reshape(-1)
-        dcols = np.concatenate(self._dirty_cols) if self._dirty_cols else np.zeros((0, 2), np.int64)
-        mijk = np.concatenate(self._member_cols) if self._member_cols else np.zeros((0, 4), np.int64)
-        self._dirty_cols, self._member_cols = [], []
+        dcols, mijk = self._take_touched()
         self._rebuild = False
         full = changed | entering  # tiles whose every cell is recomputed
         # cells of the touched columns (whether their voxels are still there or not), active ones only
-        sub = max(1, int(round(vs / res)))
-        offs = (np.arange(sub) + 0.5) * (vs / sub)
-        ox, oy = np.meshgrid(offs, offs, indexing="xy")
-
-        def cells_of(ij):  # (M, ≥2) voxel indices -> world cells of their sub-samples, per voxel row-major
-            ij = ij.astype(np.int64)
-            C = np.floor(((ij[:, 0] * vs)[:, None] + ox.ravel()[None, :]) / res).astype(np.int64).ravel()
-            R = np.floor(((ij[:, 1] * vs)[:, None] + oy.ravel()[None, :]) / res).astype(np.int64).ravel()
-            return R, C
-        DR, DC = cells_of(dcols)
+        DR, DC = self._cells_of(dcols)
         keep = self._in_active(DR, DC)
-        DR, DC = DR[keep], DC[keep]
-        extra_R: list[np.ndarray] = []  # further dirty cells: the ground band moved past one of their voxels
-        extra_C: list[np.ndarray] = []
-        if self._rebuild_bands:
-            self._near = {}
-        if self._near:  # forget tiles no longer active
-            known = np.fromiter(self._near, np.int64, len(self._near))
-            for t in np.setdiff1d(known, active_keys(known), assume_unique=True).tolist():
-                del self._near[t]
-        if adaptive:
-            cap = max(floor, self.s.max_ground_tol_m)
-            refetch = set(full) | {t for t in active_keys(np.array(sorted(set(self._all_active()) - set(self._near)), np.int64)).tolist()}
-            moved: dict[int, tuple[float, float]] = {}
-            if len(mijk):
-                # voxels near the ground plane (|h| ≤ cap) that came or went: the tile's band may move
-                MR, MC = cells_of(mijk[:, :3])
-                rep = sub * sub
-                msign = np.repeat(mijk[:, 3], rep)
-                mkey = np.repeat(pack_ijk(mijk[:, :3]), rep)
-                f = world.flat_index(MR, MC)
-                ok = (f >= 0) & self._in_active(MR, MC)
-                h = (np.repeat(mijk[:, 2], rep) + 0.5) * vs - gz[np.maximum(f, 0)]
-                near = ok & np.isfinite(h) & (h >= -cap) & (h <= cap + self.s.local_ground_m)
-                tk = self._tile_keys(MR, MC)
-                sel = np.flatnonzero(near & ~np.isin(tk, np.array(sorted(refetch), np.int64)))
-                if len(sel):
-                    order = sel[np.argsort(tk[sel], kind="stable")]
-                    ks = tk[order]
-                    starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
-                    ends = np.r_[starts[1:], len(ks)]
-                    for a, b in zip(starts, ends, strict=True):  # one merge per tile, not per voxel
-                        t = int(ks[a])
-                        o = order[a:b]
-                        got = multiset_update(self._near[t], h[o], MR[o], MC[o], mkey[o], msign[o])
-                        if got is None:  # an ambiguous removal: fetch the tile's pairs again
-                            refetch.add(t)
-                            continue
-                        self._near[t] = got
-                        b_new, b_old = band_of_sorted(got[0], vs, self.s.max_ground_tol_m), self._band.get(t, floor)
-                        if b_new != b_old:
-                            moved[t] = (min(b_new, b_old), max(b_new, b_old))
-                        self._band[t] = b_new
-            if refetch:
-                TR, TC = self._tile_cells(np.array(sorted(refetch), np.int64))
-                v, PR, PC, f, _ = self._pairs_of_cells(TR, TC)
-                h = self._height(v, gz[f])
-                tk = self._tile_keys(PR, PC)
-                near = np.isfinite(h) & (h >= -cap) & (h <= cap + self.s.local_ground_m)
-                vkey = st.col("keys")[v]
-                order = np.flatnonzero(near)
-                order = order[np.lexsort((h[order], tk[order]))]
-                ks = tk[order]
-                starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]]) if len(ks) else np.zeros(0, np.int64)
-                ends = np.r_[starts[1:], len(ks)] if len(ks) else np.zeros(0, np.int64)
-                got_t = {}
-                for a, b in zip(starts, ends, strict=True):
-                    o = order[a:b]
-                    got_t[int(ks[a])] = (h[o], PR[o], PC[o], vkey[o])
-                empty = (np.zeros(0), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64))
-                for t in refetch:
-                    got = got_t.get(t, empty)
-                    self._near[t] = got
-                    b_new, b_old = band_of_sorted(got[0], vs, self.s.max_ground_tol_m), self._band.get(t, floor)
-                    if t not in full and b_new != b_old:
-                        moved[t] = (min(b_new, b_old), max(b_new, b_old))
-                    self._band[t] = b_new
-            for t, (lo, hi) in moved.items():  # a pair changes side (ground / not ground) iff lo < h <= hi
-                hs, R, C, _ = self._near[t]
-                # a column's own ground lifts its heights by up to local_ground_m: those pairs flip too
-                a, b = np.searchsorted(hs, lo, "right"), np.searchsorted(hs, hi + self.s.local_ground_m, "right")
-                extra_R.append(R[a:b])
-                extra_C.append(C[a:b])
+        R, C = [DR[keep]], [DC[keep]]
+        self._forget_inactive_bands()
+        if self.s.ground_tol_m is None:  # adaptive bands: further cells whose voxels a moved band passed
+            for r, c in self._update_bands(full, mijk):
+                R.append(r)
+                C.append(c)
         self._rebuild_bands = False
         if full:
             FR, FC = self._tile_cells(np.array(sorted(full), np.int64))
-            DR, DC = np.r_[DR, FR], np.r_[DC, FC]
-        if extra_R:
-            DR, DC = np.r_[DR, np.concatenate(extra_R)], np.r_[DC, np.concatenate(extra_C)]
-        if not len(DR):
+            R.insert(1, FR)
+            C.insert(1, FC)
+        self._recompute_cells(np.concatenate(R), np.concatenate(C), len(full))
+
+    def _reset_world(self) -> None:
+        """Forget the world-lattice layers, the active tiles and the bands: the next build recomputes all."""
+        self._act = None
+        self.world = WorldLayers(self.s.unknown_kg_m2)
+        self._band = {}
+        self._rebuild_bands = True
+
+    def _take_touched(self) -> tuple[np.ndarray, np.ndarray]:
+        """(the (M, 2) voxel columns touched, the (M, 4) i, j, k, ±1 voxels that entered / left the
+        kept set) since the last build; both lists start empty again."""
+        dcols = np.concatenate(self._dirty_cols) if self._dirty_cols else np.zeros((0, 2), np.int64)
+        mijk = np.concatenate(self._member_cols) if self._member_cols else np.zeros((0, 4), np.int64)
+        self._dirty_cols, self._member_cols = [], []
+        return dcols, mijk
+
+    def _active_keys(self, keys: np.ndarray) -> np.ndarray:
+        """The tile keys among ``keys`` that are active."""
+        tx0, tx1, ty0, ty1 = self._act
+        x = (keys + TILE_KEY // 2) // TILE_KEY
+        y = keys - x * TILE_KEY
+        return keys[(x >= tx0) & (x <= tx1) & (y >= ty0) & (y <= ty1)]
+
+    def _cells_of(self, ij: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World cells (R, C) of the sub-samples of the voxels (or columns) ``ij`` (M, ≥2), per voxel
+        row-major (``sub²`` per voxel, as :meth:`_pairs`)."""
+        vs, res = self.store.voxel_size_m, self.s.resolution_m
+        sub = max(1, int(round(vs / res)))
+        offs = (np.arange(sub) + 0.5) * (vs / sub)
+        ox, oy = np.meshgrid(offs, offs, indexing="xy")
+        ij = ij.astype(np.int64)
+        C = np.floor(((ij[:, 0] * vs)[:, None] + ox.ravel()[None, :]) / res).astype(np.int64).ravel()
+        R = np.floor(((ij[:, 1] * vs)[:, None] + oy.ravel()[None, :]) / res).astype(np.int64).ravel()
+        return R, C
+
+    def _forget_inactive_bands(self) -> None:
+        """Drop the near-ground multisets of the tiles no longer active (all of them on a rebuild)."""
+        if self._rebuild_bands:
+            self._near = {}
+        if self._near:
+            known = np.fromiter(self._near, np.int64, len(self._near))
+            for t in np.setdiff1d(known, self._active_keys(known), assume_unique=True).tolist():
+                del self._near[t]
+
+    def _update_bands(self, full: set[int], mijk: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Bring the active tiles' near-ground multisets and bands up to date — merge the voxels
+        that entered / left the kept set into them (:meth:`_merge_members`), fetch those of new,
+        fully recomputed or ambiguous tiles again (:meth:`_refetch_bands`) — and return the cells
+        (R, C) of the pairs a moved band passed (they change side: ground / not ground)."""
+        refetch = set(full) | set(self._active_keys(np.array(sorted(set(self._all_active()) - set(self._near)),
+                                                             np.int64)).tolist())
+        moved: dict[int, tuple[float, float]] = {}  # tile -> (lower, higher) of its old and new band
+        if len(mijk):
+            self._merge_members(mijk, refetch, moved)
+        if refetch:
+            self._refetch_bands(refetch, full, moved)
+        out = []
+        for t, (lo, hi) in moved.items():  # a pair changes side (ground / not ground) iff lo < h <= hi
+            hs, R, C, _ = self._near[t]
+            # a column's own ground lifts its heights by up to local_ground_m: those pairs flip too
+            a, b = np.searchsorted(hs, lo, "right"), np.searchsorted(hs, hi + self.s.local_ground_m, "right")
+            out.append((R[a:b], C[a:b]))
+        return out
+
+    def _near_range(self) -> tuple[float, float]:
+        """Heights (m above the tile's plane) of the pairs a tile's near-ground multiset holds."""
+        cap = max(band_floor(self.store.voxel_size_m), self.s.max_ground_tol_m)
+        return -cap, cap + self.s.local_ground_m
+
+    def _set_band(self, t: int, near: tuple[np.ndarray, ...], moved: dict[int, tuple[float, float]] | None) -> None:
+        """Tile ``t``'s near-ground multiset becomes ``near`` and its band follows; a band that moved
+        is recorded in ``moved`` (unless None)."""
+        self._near[t] = near
+        floor = band_floor(self.store.voxel_size_m)
+        b_new, b_old = band_of_sorted(near[0], self.store.voxel_size_m, self.s.max_ground_tol_m), self._band.get(t, floor)
+        if moved is not None and b_new != b_old:
+            moved[t] = (min(b_new, b_old), max(b_new, b_old))
+        self._band[t] = b_new
+
+    def _merge_members(self, mijk: np.ndarray, refetch: set[int], moved: dict[int, tuple[float, float]]) -> None:
+        """Merge the near-ground pairs of the voxels that came (+1) or went (−1) (``mijk``: i, j, k,
+        sign) into their tiles' multisets, one merge per tile; a tile whose removal is ambiguous
+        joins ``refetch``."""
+        vs = self.store.voxel_size_m
+        world = self.world
+        gz = world.a["ground_z"].reshape(-1)
+        lo, hi = self._near_range()
+        MR, MC = self._cells_of(mijk[:, :3])
+        rep = len(MR) // len(mijk)
+        msign = np.repeat(mijk[:, 3], rep)
+        mkey = np.repeat(pack_ijk(mijk[:, :3]), rep)
+        f = world.flat_index(MR, MC)
+        ok = (f >= 0) & self._in_active(MR, MC)
+        h = (np.repeat(mijk[:, 2], rep) + 0.5) * vs - gz[np.maximum(f, 0)]
+        near = ok & np.isfinite(h) & (h >= lo) & (h <= hi)
+        tk = self._tile_keys(MR, MC)
+        sel = np.flatnonzero(near & ~np.isin(tk, np.array(sorted(refetch), np.int64)))
+        if not len(sel):
+            return
+        order = sel[np.argsort(tk[sel], kind="stable")]
+        ks = tk[order]
+        starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
+        ends = np.r_[starts[1:], len(ks)]
+        for a, b in zip(starts, ends, strict=True):  # one merge per tile, not per voxel
+            t = int(ks[a])
+            o = order[a:b]
+            got = multiset_update(self._near[t], h[o], MR[o], MC[o], mkey[o], msign[o])
+            if got is None:  # an ambiguous removal: fetch the tile's pairs again
+                refetch.add(t)
+                continue
+            self._set_band(t, got, moved)
+
+    def _refetch_bands(self, refetch: set[int], full: set[int], moved: dict[int, tuple[float, float]]) -> None:
+        """The near-ground multisets of the tiles ``refetch`` from their pairs, and their bands (a
+        band move of a tile in ``full`` is not recorded: every cell of it is recomputed anyway)."""
+        gz = self.world.a["ground_z"].reshape(-1)
+        lo, hi = self._near_range()
+        TR, TC = self._tile_cells(np.array(sorted(refetch), np.int64))
+        v, PR, PC, f, _ = self._pairs_of_cells(TR, TC)
+        h = self._height(v, gz[f])
+        tk = self._tile_keys(PR, PC)
+        near = np.isfinite(h) & (h >= lo) & (h <= hi)
+        vkey = self.store.col("keys")[v]
+        order = np.flatnonzero(near)
+        order = order[np.lexsort((h[order], tk[order]))]
+        ks = tk[order]
+        starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]]) if len(ks) else np.zeros(0, np.int64)
+        ends = np.r_[starts[1:], len(ks)] if len(ks) else np.zeros(0, np.int64)
+        got_t = {}
+        for a, b in zip(starts, ends, strict=True):
+            o = order[a:b]
+            got_t[int(ks[a])] = (h[o], PR[o], PC[o], vkey[o])
+        empty = (np.zeros(0), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64))
+        for t in refetch:
+            self._set_band(t, got_t.get(t, empty), None if t in full else moved)
+
+    def _recompute_cells(self, R: np.ndarray, C: np.ndarray, n_full: int) -> None:
+        """Recompute the layers of the world cells (R, C) (duplicates allowed) from their pairs;
+        ``n_full`` tiles were recomputed whole (all active ones: :attr:`cells_recomputed` counts the box)."""
+        world = self.world
+        if not len(R):
             self.cells_recomputed = 0
             return
-        v, PR, PC, f, cells = self._pairs_of_cells(DR, DC)
+        gz = world.a["ground_z"].reshape(-1)
+        v, PR, PC, f, cells = self._pairs_of_cells(R, C)
         h = self._height(v, gz[f])
-        tol = self._band_lookup(PR, PC, floor) if adaptive else np.full(h.shape, float(self.s.ground_tol_m))
+        if self.s.ground_tol_m is None:
+            tol = self._band_lookup(PR, PC, band_floor(self.store.voxel_size_m))
+        else:
+            tol = np.full(h.shape, float(self.s.ground_tol_m))
         pos = np.zeros(world.a["known"].size, np.int64)
         pos[cells] = np.arange(len(cells))
         out = self._reduce(pos[f], len(cells), v, h, tol)
         for k, a in out.items():
             world.a[k].reshape(-1)[cells] = a
-        self.cells_recomputed = int(len(cells)) if len(full) < n_act else int(world.a["known"].size)
-
+        tx0, tx1, ty0, ty1 = self._act
+        n_act = (tx1 - tx0 + 1) * (ty1 - ty0 + 1)
+        self.cells_recomputed = int(len(cells)) if n_full < n_act else int(world.a["known"].size)
 
 def solid_columns(cell: np.ndarray, through: np.ndarray, stopped: np.ndarray, ncell: int, max_permeability: float,
                   min_beams: int) -> np.ndarray:

@@ -69,10 +69,6 @@ class WorldLayers:
     def shape(self) -> tuple[int, int]:
         return self.a["known"].shape
 
-    def covers(self, rmin: int, rmax: int, cmin: int, cmax: int) -> bool:
-        H, W = self.shape
-        return H > 0 and rmin >= self.r0 and cmin >= self.c0 and rmax < self.r0 + H and cmax < self.c0 + W
-
     def realloc(self, rmin: int, rmax: int, cmin: int, cmax: int, margin: int = 64) -> None:
         """New box [rmin − margin, rmax + margin] × [cmin − margin, cmax + margin]; the overlap is kept."""
         r0, c0 = rmin - margin, cmin - margin
