@@ -215,7 +215,7 @@ def test_dirty_ground_tiles_are_refitted_a_few_per_build_nearest_the_robot_first
     refitted = {t for t, n in b.ground.columns.items() if n != before[t]}
     assert b.ground.fits - fits == 2 and refitted <= {(-1, -1), (-1, 0), (0, -1), (0, 0)}  # the 4 around (0, 0)
     builds = 1
-    while b._refit_queue:
+    while b.refit.queue:
         fits = b.ground.fits
         _assert_same(b, np.zeros(2))
         assert b.ground.fits - fits <= 2

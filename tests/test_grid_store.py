@@ -105,7 +105,7 @@ def test_the_buffered_store_equals_a_dictionary_over_random_updates_evictions_an
 
 
 def test_the_voxels_of_a_few_ground_tiles_are_found_by_key_ranges_exactly():
-    """GridBuilder._tile_ijk (key-range lookup, for refitting a few tiles) holds every voxel whose
+    """GroundRefit.tile_ijk (key-range lookup, for refitting a few tiles) holds every voxel whose
     centre lies in the tiles, in key order, as a filter over the whole map does."""
     from services.grid_publisher.grid import GridBuilder, GridSettings
     from services.grid_publisher.ground import GroundSettings, lowest_of_sorted
@@ -118,7 +118,7 @@ def test_the_voxels_of_a_few_ground_tiles_are_found_by_key_ranges_exactly():
     every = b.store.col("ijk_")[b.store.key_order()]
     tx, ty = b.ground.tile_of((every[:, 0] + 0.5) * 0.1, (every[:, 1] + 0.5) * 0.1)
     for tiles in ({(0, 0)}, {(-5, 3), (-5, 4), (2, -1)}, {(x, y) for x in range(-6, 6) for y in (-1, 0)}):
-        got = b._tile_ijk(tiles)
+        got = b.refit.tile_ijk(tiles)
         gx, gy = b.ground.tile_of((got[:, 0] + 0.5) * 0.1, (got[:, 1] + 0.5) * 0.1)
         mine = np.array([(x, y) in tiles for x, y in zip(gx.tolist(), gy.tolist(), strict=True)], bool)
         want = np.array([(x, y) in tiles for x, y in zip(tx.tolist(), ty.tolist(), strict=True)], bool)

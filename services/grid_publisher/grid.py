@@ -7,6 +7,7 @@ robot-centred multi-layer grid (grid_map style: named float32 layers, one geomet
   :mod:`~services.grid_publisher.ground_band` — the per-tile ground band above them;
 - :mod:`~services.grid_publisher.layers` — the layer names, empty and fill values, the terrain
   layers and the world-lattice layer box;
+- :mod:`~services.grid_publisher.ground_refit` — which ground tiles are refitted when;
 - here: :class:`GridSettings` and :class:`GridBuilder`. A build removes the ground and everything
   above the robot's height over the ground, then per cell reduces the remaining voxels of its
   column (:meth:`GridBuilder._reduce`): cells that saw only ground = 0; never seen =
@@ -25,15 +26,13 @@ Where the CPU of an update goes: the column-range lookups of the recomputed cell
 """
 from __future__ import annotations
 
-import math
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from common.frames import MapUpdate
-from common.voxel_index import BIAS, column_bounds, column_keys, pack_ijk
-from services.grid_publisher.ground import GroundModel, GroundSettings, lowest_of_sorted
+from common.voxel_index import column_bounds, column_keys, pack_ijk
+from services.grid_publisher.ground import GroundModel, GroundSettings
 from services.grid_publisher.ground_band import (
     TILE_KEY,
     band_floor,
@@ -41,6 +40,7 @@ from services.grid_publisher.ground_band import (
     multiset_update,
     tile_bands,
 )
+from services.grid_publisher.ground_refit import GroundRefit
 from services.grid_publisher.layers import GROUND_LAYERS, WorldLayers, empty_layers, terrain_layers
 from services.grid_publisher.voxel_store import VoxelStore
 
@@ -87,10 +87,8 @@ class GridBuilder:
         self.s = settings or GridSettings()
         self.store = VoxelStore(beams_matter=self.s.geometric_cue)
         self.ground = GroundModel(self.s.ground)
-        self._dirty: set[tuple[int, int]] | None = None  # None = refit every tile
-        self._all_dirty = True
-        self._last_refit = -1e18
-        self._refit_queue: set[tuple[int, int]] = set()  # dirty tiles due for a refit, a few per build
+        #: which ground tiles are refitted when (:class:`~services.grid_publisher.ground_refit.GroundRefit`)
+        self.refit = GroundRefit(self.ground, self.store, self.s.ground_refit_s, self.s.ground_refit_tiles)
         # incremental state
         self.world = WorldLayers(self.s.unknown_kg_m2)
         self._rebuild = True                      # next build recomputes every cell
@@ -107,7 +105,7 @@ class GridBuilder:
         n_before = len(self.store)
         changed = self.store.apply(up, min_hits=self.s.min_hits)
         if changed is None:
-            self._all_dirty = True
+            self.refit.everything()
             self._rebuild = True
             self._dirty_cols, self._member_cols = [], []
             return
@@ -117,23 +115,8 @@ class GridBuilder:
                                                       self.store.last_membership_sign.astype(np.int64)]))
         if n_before and not len(self.store):
             self._rebuild = True
-        if self._all_dirty or not len(changed):
-            return
-        vs = self.store.voxel_size_m
-        moved = self.store.last_presence_ijk  # the planes are fitted from the voxels present
-        if not len(moved):
-            return
-        tx, ty = self.ground.tile_of((moved[:, 0] + 0.5) * vs, (moved[:, 1] + 0.5) * vs)
-        if len(tx) < 100_000:
-            u = np.unique(tx * TILE_KEY + ty)  # a few tiles: the set is built from those, not per voxel
-            ux = (u + TILE_KEY // 2) // TILE_KEY
-            tiles = set(zip(ux.tolist(), (u - ux * TILE_KEY).tolist(), strict=True))
-        else:
-            tiles = None
-        if tiles is None:
-            self._all_dirty = True
-        else:
-            self._dirty = (self._dirty or set()) | tiles
+        if len(changed):
+            self.refit.touched(self.store.last_presence_ijk)  # the planes are fitted from the voxels present
 
     def prune(self, center_xy: np.ndarray, radius_m: float) -> int:
         """Forget the voxels whose centre lies farther than ``radius_m`` (horizontal, metres) from
@@ -160,96 +143,6 @@ class GridBuilder:
                                  p_plants=z.astype(np.float32), class_id=z.astype(np.uint8),
                                  last_seen_ns=z.astype(np.int64), evicted_ijk=far.astype(np.int32)))
         return len(far)
-
-    def _all_ijk(self) -> np.ndarray:
-        """Every voxel's ijk in key order (O(map): for a refit of every tile)."""
-        return self.store.col("ijk_")[self.store.key_order()]
-
-    def _refit_ground(self, robot_xy: np.ndarray | None = None) -> None:
-        """Refit ground planes: tiles never seen at once; the other dirty tiles every
-        ``ground_refit_s``, queued and refitted ``ground_refit_tiles`` per build, nearest to
-        ``robot_xy`` first. (Refitting every dirty tile in one build — one RANSAC each, then every
-        cell of the tiles whose plane moved — made one build per period many times slower than the
-        others, and that build's wait was the pipeline's latency tail; docs/benchmarks.md §9.)"""
-        vs = self.store.voxel_size_m
-        if self._all_dirty:
-            ijk = self._all_ijk()
-            low = ijk[lowest_of_sorted(ijk)]
-            self.ground.refit((low + 0.5) * vs, None)
-            self._all_dirty = False
-            self._dirty, self._refit_queue = set(), set()
-            self._last_refit = time.monotonic()
-            return
-        dirty = self._dirty or set()
-        new_tiles = {t for t in dirty if t not in self.ground.level}
-        if new_tiles:  # tiles never seen get a plane at once
-            self._refit_tiles(self._tile_ijk(new_tiles), new_tiles)
-            dirty -= new_tiles
-            self._refit_queue -= new_tiles
-        now = time.monotonic()
-        if dirty and now - self._last_refit >= self.s.ground_refit_s:
-            self._last_refit = now
-            self._refit_queue |= dirty
-            dirty = set()
-        self._dirty = dirty
-        if not self._refit_queue:
-            return
-        take = sorted(self._refit_queue)
-        n = max(1, int(self.s.ground_refit_tiles))
-        if len(take) > n:
-            t = self.ground.s.tile_m
-            c = np.array(take, np.float64) * t + 0.5 * t
-            xy = np.zeros(2) if robot_xy is None else np.asarray(robot_xy, np.float64)
-            near = np.argsort(((c - xy) ** 2).sum(axis=1), kind="stable")[:n]
-            take = [take[i] for i in near]
-        tiles = set(take)
-        self._refit_tiles(self._tile_ijk(tiles), tiles)
-        self._refit_queue -= tiles
-
-    def _tile_ijk(self, tiles: set[tuple[int, int]]) -> np.ndarray:
-        """The voxels (ijk, key order) whose centres lie in ``tiles``, found by key ranges — one
-        (i, j0..j1) run per voxel row i of each tile — so a refit of a few tiles costs O(their
-        voxels · log map), not O(map). (In the 10 Hz pipeline the O(map) gather of every voxel for
-        each refit was a large share of the grid publisher's CPU; docs/benchmarks.md §9.) Voxels of neighbouring tiles that
-        a row run takes along are filtered out in :meth:`_refit_tiles`."""
-        vs = self.store.voxel_size_m
-        t = self.ground.s.tile_m
-        rows: dict[int, list[tuple[int, int]]] = {}
-        for tx, ty in tiles:  # voxel index ranges whose centres (i + 0.5)·vs can fall in the tile
-            i0, i1 = math.floor(tx * t / vs) - 1, math.ceil((tx + 1) * t / vs) + 1
-            j0, j1 = math.floor(ty * t / vs) - 1, math.ceil((ty + 1) * t / vs) + 1
-            for i in range(i0, i1 + 1):
-                rows.setdefault(i, []).append((j0, j1))
-        lo, hi = [], []
-        for i in sorted(rows):
-            spans = sorted(rows[i])
-            a, b = spans[0]
-            for c, d in spans[1:]:  # merge overlapping spans: the ranges must be disjoint and sorted
-                if c <= b + 1:
-                    b = max(b, d)
-                else:
-                    lo.append((i, a)), hi.append((i, b))
-                    a, b = c, d
-            lo.append((i, a)), hi.append((i, b))
-        lo_a, hi_a = np.array(lo, np.int64), np.array(hi, np.int64)
-        k_lo = pack_ijk(np.column_stack([lo_a, np.full(len(lo_a), -BIAS)]))
-        k_hi = pack_ijk(np.column_stack([hi_a, np.full(len(hi_a), BIAS - 1)]))
-        return self.store.col("ijk_")[self.store.range_slots(k_lo, k_hi)]
-
-    def _refit_tiles(self, ijk: np.ndarray, tiles: set[tuple[int, int]]) -> None:
-        vs = self.store.voxel_size_m
-        tx, ty = self.ground.tile_of((ijk[:, 0] + 0.5) * vs, (ijk[:, 1] + 0.5) * vs)
-        dirty = np.array(sorted(tiles), np.int64).reshape(-1, 2)
-        x0, y0 = dirty.min(axis=0)
-        lut = np.zeros(tuple(dirty.max(axis=0) - dirty.min(axis=0) + 1), bool)
-        lut[dirty[:, 0] - x0, dirty[:, 1] - y0] = True
-        ix, iy = tx - x0, ty - y0
-        ok = (ix >= 0) & (ix < lut.shape[0]) & (iy >= 0) & (iy < lut.shape[1])
-        m = np.zeros(len(ijk), bool)
-        m[ok] = lut[ix[ok], iy[ok]]
-        sub = ijk[m]
-        low = sub[lowest_of_sorted(sub)]
-        self.ground.refit((low + 0.5) * vs, tiles)
 
     def _window(self, robot_xy: np.ndarray) -> tuple[np.ndarray, int, np.ndarray]:
         """(origin_xy, side in cells, world cell (col, row) of the window's cell (0, 0))."""
@@ -400,7 +293,7 @@ class GridBuilder:
             self._rebuild = True
             origin, n, _ = self._window(robot_xy)
             return origin, empty_layers(n, n, self.s.unknown_kg_m2)
-        self._refit_ground(robot_xy)
+        self.refit.run(robot_xy)
         changed_tiles = {t[0] * TILE_KEY + t[1] for t in self.ground.take_changed()}
         if not self.s.incremental:
             return self.full_layers(robot_xy)

@@ -1,0 +1,139 @@
+"""When the grid's ground planes are refitted, and from which voxels (docs/design.md §1.6).
+
+The grid builder reports the voxels that came or went (:meth:`GroundRefit.touched`: their tiles
+become dirty) or that everything changed (:meth:`GroundRefit.everything`); before each build
+:meth:`GroundRefit.run` refits tiles never seen at once and the other dirty tiles a few per build,
+from the lowest voxel of every column of those tiles, found in the voxel store by key ranges.
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from common.voxel_index import BIAS, pack_ijk
+from services.grid_publisher.ground import GroundModel, lowest_of_sorted
+from services.grid_publisher.ground_band import TILE_KEY
+from services.grid_publisher.voxel_store import VoxelStore
+
+
+class GroundRefit:
+    """The refit schedule of ``ground``'s tiles from the voxels of ``store``: dirty tiles are queued
+    at most every ``refit_s`` seconds and ``refit_tiles`` of the queue, nearest the robot first,
+    are refitted per build."""
+
+    def __init__(self, ground: GroundModel, store: VoxelStore, refit_s: float, refit_tiles: int):
+        self.ground, self.store = ground, store
+        self.refit_s, self.refit_tiles = float(refit_s), int(refit_tiles)
+        self.dirty: set[tuple[int, int]] | None = None  # tiles whose voxels came or went since their refit
+        self.all_dirty = True                           # refit every tile at the next run
+        self.last_refit = -1e18                         # time.monotonic() of the last queueing
+        self.queue: set[tuple[int, int]] = set()        # dirty tiles due for a refit, a few per build
+
+    def everything(self) -> None:
+        """Every tile is refitted at the next :meth:`run` (a new map, a full update)."""
+        self.all_dirty = True
+
+    def touched(self, ijk: np.ndarray) -> None:
+        """The voxels ``ijk`` (M, 3) were inserted or evicted: their tiles are dirty."""
+        if self.all_dirty or not len(ijk):
+            return
+        vs = self.store.voxel_size_m
+        tx, ty = self.ground.tile_of((ijk[:, 0] + 0.5) * vs, (ijk[:, 1] + 0.5) * vs)
+        if len(tx) >= 100_000:
+            self.all_dirty = True
+            return
+        u = np.unique(tx * TILE_KEY + ty)  # a few tiles: the set is built from those, not per voxel
+        ux = (u + TILE_KEY // 2) // TILE_KEY
+        self.dirty = (self.dirty or set()) | set(zip(ux.tolist(), (u - ux * TILE_KEY).tolist(), strict=True))
+
+    def _all_ijk(self) -> np.ndarray:
+        """Every voxel's ijk in key order (O(map): for a refit of every tile)."""
+        return self.store.col("ijk_")[self.store.key_order()]
+
+    def run(self, robot_xy: np.ndarray | None = None) -> None:
+        """Refit ground planes: tiles never seen at once; the other dirty tiles every
+        ``ground_refit_s``, queued and refitted ``ground_refit_tiles`` per build, nearest to
+        ``robot_xy`` first. (Refitting every dirty tile in one build — one RANSAC each, then every
+        cell of the tiles whose plane moved — made one build per period many times slower than the
+        others, and that build's wait was the pipeline's latency tail; docs/benchmarks.md §9.)"""
+        vs = self.store.voxel_size_m
+        if self.all_dirty:
+            ijk = self._all_ijk()
+            low = ijk[lowest_of_sorted(ijk)]
+            self.ground.refit((low + 0.5) * vs, None)
+            self.all_dirty = False
+            self.dirty, self.queue = set(), set()
+            self.last_refit = time.monotonic()
+            return
+        dirty = self.dirty or set()
+        new_tiles = {t for t in dirty if t not in self.ground.level}
+        if new_tiles:  # tiles never seen get a plane at once
+            self._refit_tiles(self.tile_ijk(new_tiles), new_tiles)
+            dirty -= new_tiles
+            self.queue -= new_tiles
+        now = time.monotonic()
+        if dirty and now - self.last_refit >= self.refit_s:
+            self.last_refit = now
+            self.queue |= dirty
+            dirty = set()
+        self.dirty = dirty
+        if not self.queue:
+            return
+        take = sorted(self.queue)
+        n = max(1, int(self.refit_tiles))
+        if len(take) > n:
+            t = self.ground.s.tile_m
+            c = np.array(take, np.float64) * t + 0.5 * t
+            xy = np.zeros(2) if robot_xy is None else np.asarray(robot_xy, np.float64)
+            near = np.argsort(((c - xy) ** 2).sum(axis=1), kind="stable")[:n]
+            take = [take[i] for i in near]
+        tiles = set(take)
+        self._refit_tiles(self.tile_ijk(tiles), tiles)
+        self.queue -= tiles
+
+    def tile_ijk(self, tiles: set[tuple[int, int]]) -> np.ndarray:
+        """The voxels (ijk, key order) whose centres lie in ``tiles``, found by key ranges — one
+        (i, j0..j1) run per voxel row i of each tile — so a refit of a few tiles costs O(their
+        voxels · log map), not O(map). (In the 10 Hz pipeline the O(map) gather of every voxel for
+        each refit was a large share of the grid publisher's CPU; docs/benchmarks.md §9.) Voxels of neighbouring tiles that
+        a row run takes along are filtered out in :meth:`_refit_tiles`."""
+        vs = self.store.voxel_size_m
+        t = self.ground.s.tile_m
+        rows: dict[int, list[tuple[int, int]]] = {}
+        for tx, ty in tiles:  # voxel index ranges whose centres (i + 0.5)·vs can fall in the tile
+            i0, i1 = math.floor(tx * t / vs) - 1, math.ceil((tx + 1) * t / vs) + 1
+            j0, j1 = math.floor(ty * t / vs) - 1, math.ceil((ty + 1) * t / vs) + 1
+            for i in range(i0, i1 + 1):
+                rows.setdefault(i, []).append((j0, j1))
+        lo, hi = [], []
+        for i in sorted(rows):
+            spans = sorted(rows[i])
+            a, b = spans[0]
+            for c, d in spans[1:]:  # merge overlapping spans: the ranges must be disjoint and sorted
+                if c <= b + 1:
+                    b = max(b, d)
+                else:
+                    lo.append((i, a)), hi.append((i, b))
+                    a, b = c, d
+            lo.append((i, a)), hi.append((i, b))
+        lo_a, hi_a = np.array(lo, np.int64), np.array(hi, np.int64)
+        k_lo = pack_ijk(np.column_stack([lo_a, np.full(len(lo_a), -BIAS)]))
+        k_hi = pack_ijk(np.column_stack([hi_a, np.full(len(hi_a), BIAS - 1)]))
+        return self.store.col("ijk_")[self.store.range_slots(k_lo, k_hi)]
+
+    def _refit_tiles(self, ijk: np.ndarray, tiles: set[tuple[int, int]]) -> None:
+        vs = self.store.voxel_size_m
+        tx, ty = self.ground.tile_of((ijk[:, 0] + 0.5) * vs, (ijk[:, 1] + 0.5) * vs)
+        dirty = np.array(sorted(tiles), np.int64).reshape(-1, 2)
+        x0, y0 = dirty.min(axis=0)
+        lut = np.zeros(tuple(dirty.max(axis=0) - dirty.min(axis=0) + 1), bool)
+        lut[dirty[:, 0] - x0, dirty[:, 1] - y0] = True
+        ix, iy = tx - x0, ty - y0
+        ok = (ix >= 0) & (ix < lut.shape[0]) & (iy >= 0) & (iy < lut.shape[1])
+        m = np.zeros(len(ijk), bool)
+        m[ok] = lut[ix[ok], iy[ok]]
+        sub = ijk[m]
+        low = sub[lowest_of_sorted(sub)]
+        self.ground.refit((low + 0.5) * vs, tiles)
