@@ -9,8 +9,9 @@ import pytest
 from test_grid_store import apply_to_model
 
 from common.frames import MapUpdate
-from services.grid_publisher.grid import LAYERS, GridBuilder, GridSettings
+from services.grid_publisher.grid import GridBuilder, GridSettings
 from services.grid_publisher.ground import GroundSettings
+from services.grid_publisher.layers import LAYERS
 
 CLASSES = ["Grass", "Vegetation", "Track", "Building", "Pedestrian", "Obstacle", "Other"]
 
@@ -177,7 +178,7 @@ def test_a_reobservation_that_changes_no_cell_field_recomputes_no_cell(min_hits)
 
 
 def test_the_voxel_store_matches_a_dictionary_of_voxels_over_random_updates_and_evictions():
-    from services.grid_publisher.grid import VoxelStore
+    from services.grid_publisher.voxel_store import VoxelStore
 
     rng = np.random.default_rng(11)
     st, ref = VoxelStore(), {}
@@ -214,7 +215,7 @@ def test_dirty_ground_tiles_are_refitted_a_few_per_build_nearest_the_robot_first
     refitted = {t for t, n in b.ground.columns.items() if n != before[t]}
     assert b.ground.fits - fits == 2 and refitted <= {(-1, -1), (-1, 0), (0, -1), (0, 0)}  # the 4 around (0, 0)
     builds = 1
-    while b._refit_queue:
+    while b.refit.queue:
         fits = b.ground.fits
         _assert_same(b, np.zeros(2))
         assert b.ground.fits - fits <= 2

@@ -8,7 +8,8 @@ from __future__ import annotations
 import numpy as np
 
 from common.frames import MapUpdate
-from services.grid_publisher.grid import VoxelStore, pack_ijk
+from common.voxel_index import pack_ijk
+from services.grid_publisher.voxel_store import VoxelStore
 
 
 def _update(rng, ijk, seq, evicted, full=False) -> MapUpdate:
@@ -66,7 +67,7 @@ def test_the_buffered_store_equals_a_dictionary_over_random_updates_evictions_an
         reused += 0 < len(st._slots.free) < free_before  # new voxels took the slots of evicted ones
         ref = apply_to_model({} if full else ref, up, ijk, ev)
         seen = np.concatenate([seen, ijk])[-5000:]
-        merged_states += not len(st._bk) and not st._dead_entries()
+        merged_states += not len(st.index.side_keys) and not st._dead_entries()
         # read without merging: the live slots in key order
         slots = st.key_order()
         keys = st.col("keys")[slots]
@@ -104,10 +105,10 @@ def test_the_buffered_store_equals_a_dictionary_over_random_updates_evictions_an
 
 
 def test_the_voxels_of_a_few_ground_tiles_are_found_by_key_ranges_exactly():
-    """GridBuilder._tile_ijk (key-range lookup, for refitting a few tiles) holds every voxel whose
+    """GroundRefit.tile_ijk (key-range lookup, for refitting a few tiles) holds every voxel whose
     centre lies in the tiles, in key order, as a filter over the whole map does."""
-    from services.grid_publisher.grid import GridBuilder, GridSettings, _lowest_of_sorted
-    from services.grid_publisher.ground import GroundSettings
+    from services.grid_publisher.grid import GridBuilder, GridSettings
+    from services.grid_publisher.ground import GroundSettings, lowest_of_sorted
 
     rng = np.random.default_rng(5)
     b = GridBuilder(GridSettings(ground=GroundSettings(tile_m=1.3)))  # tile edges off the voxel lattice
@@ -117,12 +118,12 @@ def test_the_voxels_of_a_few_ground_tiles_are_found_by_key_ranges_exactly():
     every = b.store.col("ijk_")[b.store.key_order()]
     tx, ty = b.ground.tile_of((every[:, 0] + 0.5) * 0.1, (every[:, 1] + 0.5) * 0.1)
     for tiles in ({(0, 0)}, {(-5, 3), (-5, 4), (2, -1)}, {(x, y) for x in range(-6, 6) for y in (-1, 0)}):
-        got = b._tile_ijk(tiles)
+        got = b.refit.tile_ijk(tiles)
         gx, gy = b.ground.tile_of((got[:, 0] + 0.5) * 0.1, (got[:, 1] + 0.5) * 0.1)
         mine = np.array([(x, y) in tiles for x, y in zip(gx.tolist(), gy.tolist(), strict=True)], bool)
         want = np.array([(x, y) in tiles for x, y in zip(tx.tolist(), ty.tolist(), strict=True)], bool)
         np.testing.assert_array_equal(got[mine], every[want])  # same voxels, same (key) order
-        assert len(_lowest_of_sorted(got[mine])) == len(_lowest_of_sorted(every[want]))
+        assert len(lowest_of_sorted(got[mine])) == len(lowest_of_sorted(every[want]))
 
 
 def test_prune_forgets_far_voxels_as_an_eviction_and_the_grid_stays_exact():
