@@ -12,6 +12,8 @@ point-to-point ICP against the local voxel map → map update), driven from here
   the right initial guess and the right sweep motion for deskewing;
 - KISS-ICP's deskewer normalises each scan's times with min/max (the point at the last time keeps
   its coordinates) and aborts the process when all times are equal: equal times mean "no deskew";
+  its arithmetic runs here compiled (:func:`~services.lidar_odometry.kernels.deskew_to_end`, the same
+  values within 1e-13 m), a fifth of its CPU time: its own call went through TBB and copies;
 - the range filter happens here first (``min_range_m`` … ``max_range_m``) so that every output point
   keeps its intensity;
 - a NaN pose, a jump beyond the plausible speed, or a gap longer than ``gap_reset_s`` resets the
@@ -25,10 +27,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from kiss_icp.config import KISSConfig
 from kiss_icp.kiss_icp import KissICP
-from kiss_icp.preprocess import Preprocessor
 
 from services.lidar_odometry.degeneracy import DegeneracyReport, assess_degeneracy
 from services.lidar_odometry.gyro import GyroBuffer, YawFusion, so3_exp, so3_log
+from services.lidar_odometry.kernels import deskew_to_end, in_range, transform_f32
 
 # --- SE(3) exponential and logarithm (twist = (v, w): v metres, w radians) ----------------------
 
@@ -287,10 +289,6 @@ class LidarOdometry:
     def _reset_state(self, T_world_origin: np.ndarray) -> None:
         c = self.config
         self.kiss = KissICP(c.kiss_config())
-        # range filtering is done before deskewing (keeps the point/intensity correspondence), so the
-        # deskewer itself filters nothing
-        self._preprocessor = Preprocessor(max_range=1e12, min_range=0.0, deskew=c.deskew,
-                                          max_num_threads=c.max_num_threads)
         self.T_world_origin = np.array(T_world_origin, float)  # world <- this KISS instance's origin
         self._T_end: np.ndarray | None = None  # KISS pose (origin frame) at the end time of the last scan
         self._t_end_s: float | None = None  # stamp (sweep start) of that scan, seconds
@@ -346,9 +344,7 @@ class LidarOdometry:
             return self._count_skip("duplicate", f"seq={seq} stamp_ns={stamp_ns}")
         if self._last_seq >= 0 and (seq < self._last_seq or stamp_ns < self._last_stamp_ns):
             return self._count_skip("out_of_order", f"seq={seq} after {self._last_seq}")
-        r2 = np.einsum("ij,ij->i", pts, pts)  # squared ranges: no sqrt, no (N, 3) temporary
-        in_range = (r2 > c.min_range_m**2) & (r2 < c.max_range_m**2)
-        keep = np.flatnonzero(in_range)
+        keep = in_range(pts, c.min_range_m, c.max_range_m)  # one compiled pass, no (N,) temporaries
         if keep.size < c.min_points:
             return self._count_skip("too_few_points", f"{keep.size} in range < {c.min_points}")
         if keep.size < len(pts):  # a full in-range scan (the usual case) is not copied again
@@ -395,8 +391,6 @@ class LidarOdometry:
         # re-express at the sweep start (stamp_ns): T_start = T_end · exp(−ξ·t_max); p_start = exp(ξ·t_max)·p_end
         T_back = se3_exp(self.twist * t_max) if t_max > 0 else np.eye(4)
         T_world_start = self.T_world_origin @ T_end_origin @ np.linalg.inv(T_back)
-        # einsum, not ``@``: a (N, 3)·(3, 3) matmul goes to multi-threaded OpenBLAS, whose worker then
-        # spins for ~0.1 s after the call, i.e. holds the second core through the next scan's ICP
         if up_lidar is not None and c.imu_gain > 0 and not first_of_world:
             # the IMU's roll/pitch pull the world back under gravity: a small rotation of the world
             # about the LiDAR's position (the trajectory stays continuous, yaw is untouched)
@@ -405,12 +399,14 @@ class LidarOdometry:
             C[:3, 3] = T_world_start[:3, 3] - C[:3, :3] @ T_world_start[:3, 3]
             self.T_world_origin = C @ self.T_world_origin
             T_world_start = C @ T_world_start
-        pts_start = np.einsum("ij,nj->ni", T_back[:3, :3], deskewed_end) + T_back[:3, 3]
+        # compiled, not ``@`` (a (N, 3)·(3, 3) matmul goes to multi-threaded OpenBLAS, whose worker then
+        # spins for ~0.1 s after the call) nor einsum (~10× the time), float32 written directly
+        pts_start = transform_f32(deskewed_end, T_back)
         deg = assess_degeneracy(sparse, c.degenerate_condition)
         self.counters.registered += 1
         self.counters.degenerate += int(deg.degenerate)
         status = "ok" if reset_reason is None else f"reset:{reset_reason}"
-        return OdometryResult(T_world_lidar=T_world_start, points=pts_start.astype(np.float32), keep=keep,
+        return OdometryResult(T_world_lidar=T_world_start, points=pts_start, keep=keep,
                               stamp_ns=int(stamp_ns), seq=int(seq), degeneracy=deg, status=status,
                               reset_reason=reset_reason)
 
@@ -458,10 +454,10 @@ class LidarOdometry:
         boot = self._boot_map is not None or self._boot_left > 0
         for _ in range(2):
             kiss = KissICP(c.kiss_config())
-            frame0 = np.asarray(self._preprocessor.preprocess(pts0, times0, se3_exp(xi * sweep0_s)))
+            frame0 = deskew_to_end(pts0, times0, xi * sweep0_s)
             _, down0 = kiss.voxelize(frame0)
             kiss.local_map.update(down0, np.eye(4))
-            frame1 = np.asarray(self._preprocessor.preprocess(pts1, times1, se3_exp(xi * sweep1_s)))
+            frame1 = deskew_to_end(pts1, times1, xi * sweep1_s)
             source1, down1 = kiss.voxelize(frame1)
             guess = se3_exp(xi * dt)
             if boot:
@@ -540,9 +536,8 @@ class LidarOdometry:
     def _register_kiss(self, pts: np.ndarray, times: np.ndarray, sweep_s: float, t_end_s: float, t_max: float = 0.0):
         """KISS-ICP's register_frame with a velocity prior; None (and ``self._failure``) on NaN/jump."""
         c, k = self.config, self.kiss
-        if c.deskew and sweep_s > 1e-6:
-            sweep_motion = se3_exp(self.twist * sweep_s)
-            frame = self._preprocessor.preprocess(pts, times, sweep_motion)
+        if c.deskew and sweep_s > 1e-6:  # KISS-ICP's deskewer, compiled (kernels.deskew_to_end)
+            frame = deskew_to_end(pts, times, self.twist * sweep_s)
         else:  # KISS-ICP aborts on equal times; no spread means nothing to deskew
             frame = pts
         source, frame_downsample = k.voxelize(frame)
