@@ -152,7 +152,8 @@ class OdometryConfig:
       the dense sweeps and the Ouster pairs, while the park drift has its minimum near 5; fewer
       candidates per neighbour search, too.
     - ``max_num_threads`` 0 (= all cores for KISS-ICP's TBB loops): a higher scan rate than 1 thread
-      at the same CPU time per scan; a busy machine narrows that.
+      at the same CPU time per scan; a busy machine narrows that (under load 1, 2 and all threads
+      gave the same CPU and wall time per alignment: no TBB spinning to be seen).
 
     ``voxel_size_m=None`` = max range / 100.
     ``max_speed_m_s`` / ``max_rate_rad_s`` bound a plausible motion (a jump beyond them resets);
