@@ -99,3 +99,13 @@ def in_range(points: np.ndarray, min_m: float, max_m: float) -> np.ndarray:
     out = np.empty(len(p), np.int64)
     n = _in_range(p, float(min_m) ** 2, float(max_m) ** 2, out)
     return out[:n]
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) every kernel with the types the odometry calls them with:
+    numba's first call in a process costs ~1 s of CPU (its typing context), which would otherwise fall
+    on the first scan."""
+    p = np.zeros((2, 3))
+    deskew_to_end(p, np.array([0.0, 0.1]), np.zeros(6))
+    transform_f32(p, np.eye(4))
+    in_range(p, 0.0, 1.0)

@@ -15,6 +15,7 @@ logged once each; resets (gap, jump, NaN pose) are logged with their reason and 
 """
 from __future__ import annotations
 
+import threading
 from typing import Any
 
 import numpy as np
@@ -37,6 +38,7 @@ from common.options import settings_from
 from common.service import Input, Output, Service
 from services.lidar_odometry.external import PoseBuffer, UpBuffer, deskew_first_order, imu_up
 from services.lidar_odometry.gyro import GyroBuffer
+from services.lidar_odometry.kernels import warm_up
 from services.lidar_odometry.odometry import LidarOdometry, OdometryConfig, Skip, se3_log
 from services.lidar_odometry.options import Options
 from services.lidar_odometry.relocalise import (
@@ -164,6 +166,16 @@ class LidarOdometryService(Service):
         self._extr = frame
 
     def setup(self) -> None:
+        # the compiled per-point passes in the background (numba's first call costs ~1 s of CPU): the
+        # liveliness token must not wait for them, and the first scan should not pay for them either
+        def warm() -> None:
+            try:
+                warm_up()
+                self.log.info("kernel_ready service=%s", self.name)
+            except Exception as e:  # never fatal: the first scan compiles again and reports
+                self.log.error("kernel_warmup_failed service=%s error=%r", self.name, e)
+
+        threading.Thread(target=warm, name="odometry-warmup", daemon=True).start()
         if self.imu is not None:  # in the transport's thread: a scan needs the sample of its own time,
             # and through the worker's round-robin queue the 100 Hz samples fell behind the 10 Hz scans
             self._imu_sub = self.session.declare_subscriber(
