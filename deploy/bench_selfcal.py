@@ -188,6 +188,78 @@ def evaluate(physics: dict, table: dict[str, float], plants: list[str], segments
     }
 
 
+def by_truth_kind(recording, keys, desc: dict, segments: list, T_base_lidar: np.ndarray, length_m: float,
+                  width_m: float) -> dict:
+    """What the grid and the estimator said under the footprint, per TRUE vegetation kind (tall grass, crop
+    rows, bushes): each segment is put to the kind under most of its true vegetation footprint (the truth grid
+    at the true body poses of the segment, the kind from the track's ``track_vegetation`` regions by arc
+    length; ``mixed`` when no kind holds 70 % of it, ``none`` without vegetation), then per kind the sums of the
+    true class areas, of the grid's raised class areas (``raised_m2``: the ``class`` layer), of the estimator's
+    class areas (after borrowing) and of its other / unknown areas (time-mean footprint m², summed)."""
+    from common.codec import decode
+    from common.frames import Grid, Pose
+    from common.recording import read_recording
+    from services.density_estimator.segments import footprint_points
+
+    truth, poses = None, []
+    for m in read_recording(recording, [keys.topic("truth_grid"), keys.topic("truth_pose")]):
+        if m.key == keys.topic("truth_grid"):
+            truth = decode(m.data, Grid)
+        else:
+            f = decode(m.data, Pose)
+            poses.append((f.stamp_ns, f.T_world_lidar @ np.linalg.inv(T_base_lidar)))
+    regions = desc.get("layout", {}).get("regions", {}).get("track_vegetation", [])
+    if truth is None or not poses or not regions:
+        return {}
+    t = np.array([p[0] for p in poses], np.int64)
+    path = np.asarray(desc["path_xy"], np.float64)
+    s_path = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))]
+    names = list(segments[0].class_names) if segments else []
+    fp = footprint_points(length_m, width_m)
+    per = length_m * width_m / len(fp)
+    H, W = truth.shape
+    out: dict = {}
+    for sg in segments:
+        sel = np.flatnonzero((t >= sg.t0_ns) & (t <= sg.stamp_ns))
+        if not len(sel):
+            continue
+        T = np.stack([poses[i][1] for i in sel])
+        yaw = np.arctan2(T[:, 1, 0], T[:, 0, 0])[:, None]
+        wx = T[:, 0, 3:4] + np.cos(yaw) * fp[:, 0] - np.sin(yaw) * fp[:, 1]
+        wy = T[:, 1, 3:4] + np.sin(yaw) * fp[:, 0] + np.cos(yaw) * fp[:, 1]
+        c = np.clip(np.floor((wx - truth.origin_xy[0]) / truth.resolution_m).astype(np.int64), 0, W - 1)
+        r = np.clip(np.floor((wy - truth.origin_xy[1]) / truth.resolution_m).astype(np.int64), 0, H - 1)
+        tc = truth.layers["class"][r, c].astype(np.int64).ravel()
+        d2 = (wx.ravel()[:, None] - path[None, :, 0]) ** 2 + (wy.ravel()[:, None] - path[None, :, 1]) ** 2
+        sp = s_path[np.argmin(d2, axis=1)]
+        kind = np.full(sp.shape, "none", object)
+        for g in regions:
+            a, b = g["s_m"]
+            kind[(sp >= a - 0.5) & (sp <= b + 0.5)] = g["kind"]
+        veg = (tc >= 0) & np.isin(tc, [names.index(n) for n in ("Grass", "Vegetation") if n in names])
+        kinds, counts = np.unique(kind[veg], return_counts=True) if veg.any() else (np.array([]), np.array([]))
+        k = "none" if not veg.any() else (str(kinds[np.argmax(counts)]) if counts.max() >= 0.7 * counts.sum() else "mixed")
+        e = out.setdefault(k, {"segments": 0, "used": 0, "truth_m2": {}, "grid_raised_m2": {}, "estimator_m2": {},
+                               "other_m2": 0.0, "unknown_m2": 0.0})
+        e["segments"] += 1
+        e["used"] += int(sg.used)
+        n_p = len(sel)
+        for ci in np.unique(tc[veg]):
+            e["truth_m2"][names[ci]] = e["truth_m2"].get(names[ci], 0.0) + float(np.sum(tc == ci)) * per / n_p
+        for ci, n in enumerate(names):
+            if sg.raised_m2 is not None and sg.raised_m2[ci] > 0:
+                e["grid_raised_m2"][n] = e["grid_raised_m2"].get(n, 0.0) + float(sg.raised_m2[ci])
+            if sg.area_m2[ci] > 0:
+                e["estimator_m2"][n] = e["estimator_m2"].get(n, 0.0) + float(sg.area_m2[ci])
+        e["other_m2"] += sg.other_area_m2
+        e["unknown_m2"] += sg.unknown_area_m2
+    for e in out.values():
+        for key in ("truth_m2", "grid_raised_m2", "estimator_m2"):
+            e[key] = {n: round(v, 2) for n, v in e[key].items()}
+        e["other_m2"], e["unknown_m2"] = round(e["other_m2"], 2), round(e["unknown_m2"], 2)
+    return out
+
+
 def main(args: argparse.Namespace) -> int:
     import socket
 
@@ -240,6 +312,8 @@ def main(args: argparse.Namespace) -> int:
     table = {c.name: c.density_kg_m2 for c in cfg.classes}
     plants = [c.name for c in cfg.classes if c.macro == PLANTS]
     res = evaluate(desc["physics"], table, plants, segments, estimate, cfg.robot_profile.mass_kg)
+    res["by_truth_kind"] = by_truth_kind(recording, keys, desc, segments, cfg.robot_profile.T_base_lidar(),
+                                         cfg.robot_profile.length_m, cfg.robot_profile.width_m)
     st = r.status.get("density_estimator", {}).get("extra", {})
     res.update({"scenario": args.scenario, "seed": args.seed, "seconds": args.seconds, "recording": str(recording),
                 "fusion_method": args.fusion_method, "driven_m": round(desc["physics"].get("driven_m", 0.0), 2),
@@ -255,5 +329,8 @@ def main(args: argparse.Namespace) -> int:
           f"({a['segments']} segments) non_plants_unchanged={res['non_plants_unchanged']} "
           f"learn_ms_per_pose p95={st.get('learn_ms_p95')} max={st.get('learn_ms_max')} segments={res['segments']}",
           flush=True)
+    for k, e in res["by_truth_kind"].items():
+        print(f"  truth {k:<10} segments={e['segments']} used={e['used']} truth={e['truth_m2']} grid class={e['grid_raised_m2']} "
+              f"estimator={e['estimator_m2']} other={e['other_m2']} unknown={e['unknown_m2']}", flush=True)
     write_json(args.json, res)
     return 0

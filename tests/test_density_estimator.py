@@ -129,6 +129,44 @@ def test_footprint_areas_and_segment_cutter():
     assert cut.pose(3_600_000_000 + 2_000_000_000, np.zeros(3)) is None and cut.dropped == 1  # a 2 s gap
 
 
+
+def test_footprint_areas_borrow_neighbouring_evidence():
+    """An unclassified raised column takes the class mix of the columns with evidence within the radius."""
+    n = 40
+    cls = np.full((n, n), -1.0, np.float32)
+    dens = np.zeros((n, n), np.float32)
+    known = np.ones((n, n), np.float32)
+    classified = np.ones((n, n), np.float32)
+    o = np.array([-2.0, -2.0])
+    cls[:, 20:22], dens[:, 20:22] = V, 20.0            # x in [0, 0.2): a crop row's front, seen by the camera
+    dens[:, 22:26], classified[:, 22:26] = 250.0, 0.0   # x in [0.2, 0.6): its hidden rest, no spectra
+    pose = np.array([[0.3, 0.0, 0.0]])                  # footprint x in [-0.3, 0.9): 0.2 + 0.4 m of the row
+    a, other, unknown = footprint_areas(cls, dens, known, o, 0.1, pose, ADAPT, 1.2, 0.8, classified)
+    assert a[V] == pytest.approx(0.16) and other == pytest.approx(0.32) and unknown == 0
+    got: list = []
+    a, other, _ = footprint_areas(cls, dens, known, o, 0.1, pose, ADAPT, 1.2, 0.8, classified, fill_radius_m=0.2,
+                                  borrowed=got)
+    assert a[V] == pytest.approx(0.16 + 0.16) and other == pytest.approx(0.16)  # x in [0.4, 0.6): too far
+    assert got == [pytest.approx(0.16)]
+    a, other, _ = footprint_areas(cls, dens, known, o, 0.1, pose, ADAPT, 1.2, 0.8, classified, fill_radius_m=0.5)
+    assert a[V] == pytest.approx(0.48) and other == 0
+    # a solid column (the grid's geometric cue) borrows nothing
+    d2 = dens.copy()
+    d2[:, 22:26] = 2400.0
+    a, other, _ = footprint_areas(cls, d2, known, o, 0.1, pose, ADAPT, 1.2, 0.8, classified, fill_radius_m=0.5,
+                                  fill_max_kg_m2=1000.0)
+    assert a[V] == pytest.approx(0.16) and other == pytest.approx(0.32)
+    # neighbours half ¬Plants: half the borrowed area stays other
+    cls[:20, 20:22], dens[:20, 20:22] = CLASS_NAMES.index("Obstacle"), 2400.0
+    a, other, _ = footprint_areas(cls, dens, known, o, 0.1, np.array([[0.3, 0.0, np.pi / 2]]), ADAPT, 1.2, 0.8,
+                                  classified, fill_radius_m=0.3)
+    assert 0 < a[V] < 0.48 and other > 0
+    # a cell the map knows only from the robot's trail (classified 0, density 0) is unknown, not bare
+    classified[:, :20], dens[:, :20] = 0.0, 0.0
+    a, other, unknown = footprint_areas(cls, dens, known, o, 0.1, np.array([[-1.0, 0.0, 0.0]]), ADAPT, 1.2, 0.8,
+                                        classified, fill_radius_m=0.5)
+    assert a.sum() == 0 and other == pytest.approx(0.96) == unknown
+
 def _grid(seq: int) -> Grid:
     cls = np.full((200, 200), G, np.float32)
     dens = np.full((200, 200), 10.0, np.float32)

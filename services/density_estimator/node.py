@@ -67,6 +67,7 @@ class DensityEstimatorService(Service):
         self.last_stamp = 0
         self.learn_ms = collections.deque(maxlen=1000)
         self.reasons: dict[str, int] = {}
+        self.borrowed_m2 = 0.0  # footprint area (m², time mean, summed over segments) that borrowed its class
         self.path = Path(o.data_dir) / STATE_FILE if o.data_dir else None
         self._saved_t = 0.0
         self._dirty = False
@@ -127,9 +128,12 @@ class DensityEstimatorService(Service):
             raised, pp = None, None
         else:
             g = self.grid.layers
+            lent: list = []
             area, other, unknown = footprint_areas(g["class"], g["density_kg_m2"], g["known"], self.grid.origin_xy,
                                           self.grid.resolution_m, raw.poses_xy_yaw, est.adapt, rp.length_m, rp.width_m,
-                                          g.get("classified"))
+                                          g.get("classified"), self.options.fill_radius_m, self.options.fill_max_kg_m2,
+                                          lent)
+            self.borrowed_m2 += lent[0] if lent else 0.0
             raised, pp = raised_by_class(g["class"], g["density_kg_m2"], g["known"], g.get("p_plants"),
                                          self.grid.origin_xy, self.grid.resolution_m, raw.poses_xy_yaw, n,
                                          rp.length_m, rp.width_m)
@@ -179,7 +183,7 @@ class DensityEstimatorService(Service):
         return {"segments": dict(self.reasons), "used": self.est.used, "frozen": self.est.frozen,
                 "density_kg_m2": dict(zip(self.est.class_names, np.round(self.est.densities(), 3).tolist(), strict=True)),
                 "learn_ms_p95": round(float(np.percentile(ms, 95)), 4), "learn_ms_max": round(float(ms.max()), 4),
-                "pose_gaps": self.cutter.dropped, "data_dir": str(self.path.parent) if self.path else None}
+                "pose_gaps": self.cutter.dropped, "borrowed_m2": round(self.borrowed_m2, 3), "data_dir": str(self.path.parent) if self.path else None}
 
 
 def make_service(cfg: TtaConfig, options: dict | None = None) -> DensityEstimatorService:

@@ -26,5 +26,9 @@ class Options(ServiceOptions):
     alpha_max: float = option(1.05, "", "segments keeping more than this are not used (bump, push)", gt=0)
     max_other_frac: float = option(0.25, "", "segments with more of their footprint over ¬Plants/unknown cells are not used",
                                    ge=0, le=1)
+    fill_radius_m: float = option(0.5, "m", "a raised column without spectral evidence under the footprint takes the class "
+                                  "mix of the columns with evidence within this radius (0: it counts as other)", ge=0)
+    fill_max_kg_m2: float = option(1000.0, "kg/m²", "columns without evidence denser than this (the grid's solid columns) "
+                                   "never borrow a class", ge=0)
     grid_wait_s: float = option(5.0, "s", "a segment waits this long for a grid of its time, then takes the latest", ge=0)
     save_every_s: float = option(5.0, "s", "write the estimate to data_dir at most this often", gt=0)

@@ -6,6 +6,10 @@
   unknown cells and cells of classes that do not adapt with density > 0 count as ``other``. This is the
   footprint at each pose (what the robot is pushing through at that moment), not the union sweep of the
   path scorer: the physics keeps ``alpha`` of the speed while in contact.
+  A raised column without spectral evidence (``classified`` 0) under the footprint takes the class mix of
+  the raised columns WITH evidence within ``fill_radius_m`` of it (the same plant, seen by the camera from
+  farther away; docs/selfcal.md "Borrowed evidence"); with none there, or denser than ``fill_max_kg_m2``
+  (a column the grid's geometric cue calls solid), it stays ``other``.
 - :class:`SegmentCutter`: accumulates (time, T_world_base) poses and the commanded forward speed and
   cuts a segment every ``segment_s`` seconds: measured speed = path length of the body positions / time.
 
@@ -27,13 +31,37 @@ def footprint_points(length_m: float, width_m: float, step_m: float = 0.1) -> np
     return np.column_stack([X.ravel(), Y.ravel()])
 
 
+def _neighbour_classes(cls: np.ndarray, evidence: np.ndarray, r: np.ndarray, q: np.ndarray, n_classes: int,
+                       k: int) -> np.ndarray:
+    """(len(r), C) counts of the cells with ``evidence`` of each class within ``k`` cells (a square of side
+    2k+1) of cells (r, q): box sums of the class indicators over the samples' bounding box only."""
+    H, W = cls.shape
+    r0, r1 = max(int(r.min()) - k, 0), min(int(r.max()) + k + 1, H)
+    c0, c1 = max(int(q.min()) - k, 0), min(int(q.max()) + k + 1, W)
+    sub = np.where(evidence[r0:r1, c0:c1], cls[r0:r1, c0:c1], -1).astype(np.int64)
+    h, w = sub.shape
+    ok = (sub >= 0) & (sub < n_classes)
+    onehot = np.zeros((n_classes, h, w), np.int32)
+    onehot[sub[ok], *np.nonzero(ok)] = 1
+    S = np.zeros((n_classes, h + 1, w + 1), np.int32)
+    S[:, 1:, 1:] = onehot.cumsum(1).cumsum(2)
+    rr, qq = r - r0, q - c0
+    a0, a1 = np.clip(rr - k, 0, h), np.clip(rr + k + 1, 0, h)
+    b0, b1 = np.clip(qq - k, 0, w), np.clip(qq + k + 1, 0, w)
+    return (S[:, a1, b1] - S[:, a0, b1] - S[:, a1, b0] + S[:, a0, b0]).T
+
+
 def footprint_areas(cls: np.ndarray, density: np.ndarray, known: np.ndarray, origin_xy, resolution_m: float,
                     poses_xy_yaw: np.ndarray, adapt: np.ndarray, length_m: float, width_m: float,
-                    classified: np.ndarray | None = None) -> tuple[np.ndarray, float, float]:
+                    classified: np.ndarray | None = None, fill_radius_m: float = 0.0,
+                    fill_max_kg_m2: float = np.inf, borrowed: list | None = None) -> tuple[np.ndarray, float, float]:
     """((C,) m² per class, other m², of which unknown m²): time-mean footprint areas at ``poses_xy_yaw`` (M, 3)
     (module docstring).
 
-    ``cls`` (rows, cols) class ids (−1 unknown), ``density`` kg/m², ``known`` 1/0; ``adapt`` (C,) bool."""
+    ``cls`` (rows, cols) class ids (−1 unknown), ``density`` kg/m², ``known`` 1/0; ``adapt`` (C,) bool;
+    ``classified`` 1/0 (None: every known cell has evidence). ``fill_radius_m`` > 0: unclassified raised cells
+    borrow the class mix of raised cells with evidence within that radius (module docstring). ``borrowed``:
+    a list the borrowed area (m², time mean) is appended to (diagnostics)."""
     fp = footprint_points(length_m, width_m)
     per = length_m * width_m / len(fp)
     P = np.asarray(poses_xy_yaw, np.float64).reshape(-1, 3)
@@ -47,7 +75,8 @@ def footprint_areas(cls: np.ndarray, density: np.ndarray, known: np.ndarray, ori
     r, q = np.clip(row, 0, H - 1), np.clip(col, 0, W - 1)
     k = cls[r, q]
     d = density[r, q]
-    kn = inside & (known[r, q] > 0) & np.isfinite(d)
+    geo = inside & (known[r, q] > 0) & np.isfinite(d)
+    kn = geo.copy()
     if classified is not None:  # a column without spectral evidence holds the unclassified density
         kn &= classified[r, q] > 0
     raised = kn & (d > 0)
@@ -56,10 +85,25 @@ def footprint_areas(cls: np.ndarray, density: np.ndarray, known: np.ndarray, ori
     ok = kk >= 0
     is_adapt[ok] = adapt[kk[ok]]
     n_poses = max(len(P), 1)
-    areas = np.bincount(kk[is_adapt], minlength=adapt.size)[: adapt.size] * per / n_poses
-    other = float(np.count_nonzero(~kn | (raised & ~is_adapt))) * per / n_poses
-    unknown = float(np.count_nonzero(~kn)) * per / n_poses
-    return areas.astype(np.float64), other, unknown
+    areas = np.bincount(kk[is_adapt], minlength=adapt.size)[: adapt.size] * per
+    other = float(np.count_nonzero(~kn | (raised & ~is_adapt))) * per
+    # unknown: no map data (a cell known only from the robot's own trail, ``classified`` 0 at density 0, too)
+    unknown = float(np.count_nonzero(~geo | (~kn & (d <= 0)))) * per
+    lent = 0.0
+    if classified is not None and fill_radius_m > 0:
+        fill = geo & ~kn & (d > 0) & (d <= fill_max_kg_m2)
+        if fill.any():
+            ev = (known > 0) & (classified > 0) & (density > 0) & np.isfinite(density)
+            nb = _neighbour_classes(cls, ev, r[fill], q[fill], adapt.size, int(round(fill_radius_m / resolution_m)))
+            tot = nb.sum(axis=1)
+            share = nb[tot > 0] / tot[tot > 0, None]  # each borrowing sample: its neighbours' class mix
+            lend = share[:, adapt].sum(axis=0) * per
+            areas[adapt] += lend
+            lent = float(lend.sum())
+            other -= lent
+    if borrowed is not None:
+        borrowed.append(lent / n_poses)
+    return (areas / n_poses).astype(np.float64), max(other, 0.0) / n_poses, unknown / n_poses
 
 
 def raised_by_class(cls: np.ndarray, density: np.ndarray, known: np.ndarray, p_plants: np.ndarray | None, origin_xy,
