@@ -243,6 +243,8 @@ def by_truth_kind(recording, keys, desc: dict, segments: list, T_base_lidar: np.
                                "other_m2": 0.0, "unknown_m2": 0.0})
         e["segments"] += 1
         e["used"] += int(sg.used)
+        e.setdefault("reasons", {})
+        e["reasons"][sg.reason or "used"] = e["reasons"].get(sg.reason or "used", 0) + 1
         n_p = len(sel)
         for ci in np.unique(tc[veg]):
             e["truth_m2"][names[ci]] = e["truth_m2"].get(names[ci], 0.0) + float(np.sum(tc == ci)) * per / n_p
@@ -330,7 +332,7 @@ def main(args: argparse.Namespace) -> int:
           f"learn_ms_per_pose p95={st.get('learn_ms_p95')} max={st.get('learn_ms_max')} segments={res['segments']}",
           flush=True)
     for k, e in res["by_truth_kind"].items():
-        print(f"  truth {k:<10} segments={e['segments']} used={e['used']} truth={e['truth_m2']} grid class={e['grid_raised_m2']} "
+        print(f"  truth {k:<10} segments={e['segments']} {e.get('reasons')} truth={e['truth_m2']} grid class={e['grid_raised_m2']} "
               f"estimator={e['estimator_m2']} other={e['other_m2']} unknown={e['unknown_m2']}", flush=True)
     write_json(args.json, res)
     return 0
