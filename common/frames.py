@@ -435,7 +435,7 @@ class DensitySegment(Frame):
     class_names: list[str]
     area_m2: array("float64", ("C",), finite=True)
     other_area_m2: float = Field(ge=0)
-    unknown_area_m2: float = Field(default=0.0, ge=0)  # of other_area_m2: cells the grid does not know
+    unknown_area_m2: float = Field(default=0.0, ge=0)  # of other_area_m2: cells without map data (unknown, or known only from the robot's trail)
     #: diagnostics: area (m²) of raised known cells per class (adapting or not), mean p_plants over them
     raised_m2: array("float64", ("C",), finite=True) | None = None
     p_plants_raised: float | None = None

@@ -199,7 +199,6 @@ def by_truth_kind(recording, keys, desc: dict, segments: list, T_base_lidar: np.
     from common.codec import decode
     from common.frames import Grid, Pose
     from common.recording import read_recording
-    from services.density_estimator.segments import footprint_points
 
     truth, poses = None, []
     for m in read_recording(recording, [keys.topic("truth_grid"), keys.topic("truth_pose")]):
@@ -211,8 +210,16 @@ def by_truth_kind(recording, keys, desc: dict, segments: list, T_base_lidar: np.
     regions = desc.get("layout", {}).get("regions", {}).get("track_vegetation", [])
     if truth is None or not poses or not regions:
         return {}
+    return kind_table(truth, poses, np.asarray(desc["path_xy"], np.float64), regions, segments, length_m, width_m)
+
+
+def kind_table(truth, poses: list, path: np.ndarray, regions: list[dict], segments: list, length_m: float,
+               width_m: float) -> dict:
+    """:func:`by_truth_kind` from the truth grid (``class`` layer), the true body poses [(stamp_ns, T_world_base)],
+    the track's centre line ``path`` (P, 2) (arc length from its first point) and its vegetation ``regions``."""
+    from services.density_estimator.segments import footprint_points
+
     t = np.array([p[0] for p in poses], np.int64)
-    path = np.asarray(desc["path_xy"], np.float64)
     s_path = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))]
     names = list(segments[0].class_names) if segments else []
     fp = footprint_points(length_m, width_m)

@@ -243,3 +243,42 @@ def test_map_keeper_hook_takes_only_confident_vegetation_densities():
     got = svc.keeper.map.class_density_kg_m2
     assert got[G] == 37.0 and got[V] == 20.0 and got[CLASS_NAMES.index("Obstacle")] == 2400.0
     assert svc.learned_updates == 1
+
+
+def test_bench_selfcal_kind_table():
+    """Segments go to the true kind under most of their footprint; the grid's and the estimator's areas add up per kind."""
+    from common.frames import DensitySegment, Grid
+    from deploy.bench_selfcal import kind_table
+
+    n = 100
+    cls = np.full((20, n), -1.0, np.float32)
+    cls[:, 20:40] = G                                     # x in [2, 4): tall grass
+    cls[:, 60:80] = V                                     # x in [6, 8): crop
+    truth = Grid(robot="r1", seq=0, stamp_ns=0, frame_id="world", origin_xy=np.array([0.0, -1.0]), resolution_m=0.1,
+                 layers={"class": cls}, robot_xy_yaw=np.zeros(3))
+    path = np.column_stack([np.arange(0.0, 10.01, 0.5), np.zeros(21)])
+    regions = [{"kind": "tall_grass", "s_m": [2.0, 4.0]}, {"kind": "crop", "s_m": [6.0, 8.0]}]
+
+    def pose(x):
+        T = np.eye(4)
+        T[0, 3] = x
+        return T
+
+    poses = [(k * 100_000_000, pose(0.1 * k)) for k in range(101)]
+    area = np.zeros(len(CLASS_NAMES))
+    area[V] = 0.9
+    raised = area.copy()
+
+    def seg(t0, t1, used, reason=""):
+        return DensitySegment(robot="r1", seq=0, stamp_ns=t1, frame_id="world", t0_ns=t0, class_names=CLASS_NAMES,
+                              area_m2=area, other_area_m2=0.05, raised_m2=raised, alpha=0.9, v_cmd_m_s=1.0,
+                              v_meas_m_s=0.9, length_m=1.0, used=used, reason=reason)
+
+    segs = [seg(2_600_000_000, 3_400_000_000, True), seg(6_600_000_000, 7_400_000_000, False, "gated"),
+            seg(9_000_000_000, 9_900_000_000, False, "bare")]
+    out = kind_table(truth, poses, path, regions, segs, 1.2, 0.8)
+    assert set(out) == {"tall_grass", "crop", "none"}
+    assert out["tall_grass"]["truth_m2"] == {"Grass": pytest.approx(0.96)} and out["tall_grass"]["used"] == 1
+    assert out["tall_grass"]["grid_raised_m2"] == {"Vegetation": 0.9}  # the grid called the grass Vegetation
+    assert out["crop"]["truth_m2"] == {"Vegetation": pytest.approx(0.96)} and out["crop"]["reasons"] == {"gated": 1}
+    assert out["none"]["truth_m2"] == {} and out["none"]["other_m2"] == 0.05
