@@ -223,8 +223,7 @@ def test_refits_of_some_tiles_leave_the_planes_a_full_resolve_gives_and_report_w
             np.testing.assert_array_equal(model.planes[t], ref.planes[t], err_msg=f"tile {t} step {step}")
         diff = {t for t in set(before) | set(model.planes)
                 if t not in before or t not in model.planes or not np.array_equal(before[t], model.planes[t])}
-        # the blended ground reads a tile's plane up to half a tile into each neighbour
-        assert model.take_changed() == {(x + dx, y + dy) for x, y in diff for dx in (-1, 0, 1) for dy in (-1, 0, 1)}, step
+        assert model.take_changed() == diff, step
         if model.planes:
             t = next(iter(model.planes))
             x, y = (np.array(t, float) + 0.5) * 2.0
@@ -234,11 +233,8 @@ def test_refits_of_some_tiles_leave_the_planes_a_full_resolve_gives_and_report_w
 
 
 def test_slope_and_step_layers_follow_the_ground_planes():
-    """A 15 % / 8 % slope reads as atan(hypot(0.15, 0.08)) everywhere inside a tile. Where two tiles'
-    planes disagree (one tile column lifted 0.3 m) the blended ground passes from one plane to the
-    other over the tiles' nearer halves: each tile's centre keeps its own plane, the border lies
-    halfway, and no step appears at the border (piecewise planes made one at every border whose
-    fits disagreed)."""
+    """A 15 % / 8 % slope reads as atan(hypot(0.15, 0.08)) everywhere inside a tile; where two tiles'
+    planes disagree (one tile lifted 0.3 m) the step layer shows it at their border."""
     ground, gx, gy = sloped_ground(-8, 8, -8, 8)
     b = GridBuilder(GridSettings(size_m=12.0, resolution_m=0.1, robot_height_m=1.5, unknown_kg_m2=250.0))
     b.apply(update(ground, 0.0, seq=0, class_id=2))
@@ -252,13 +248,5 @@ def test_slope_and_step_layers_follow_the_ground_planes():
     b2.apply(update(lifted, 0.0, seq=0, class_id=2))
     origin, L2 = b2.build(np.array([0.0, 0.0]))
     col = int(np.floor((0.0 - origin[0]) / 0.1))  # the border x = 0
-    rows = slice(20, 100)  # y in [-4, 4): away from the window's edge
-    dz = L2["ground_z"] - L["ground_z"]  # the lift as the ground model sees it
-    assert np.nanmedian(dz[rows, col + 25]) == pytest.approx(0.3, abs=0.03)  # x = 2.5: the lifted tile's centre
-    assert np.nanmedian(dz[rows, col - 25]) == pytest.approx(0.0, abs=0.03)  # x = -2.5: the other tile's centre
-    assert np.nanmedian(dz[rows, col]) == pytest.approx(0.15, abs=0.03)      # the border: halfway
-    # the field's own slope is 15 mm per 0.1 m cell, the ramp adds 6; a step at the border would be 150
-    assert np.nanmax(L2["step_m"][rows, col - 2:col + 2]) < 0.03
-    assert np.nanmedian(L2["slope_deg"][rows, col]) > want + 1.0  # the ramp is steeper than the field
-
-
+    assert np.nanmedian(L2["step_m"][:, col - 1:col + 1].max(axis=1)) > 0.2
+    assert np.nanmedian(L2["step_m"][:, col + 10]) < 0.05

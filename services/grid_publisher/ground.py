@@ -4,16 +4,9 @@ Per tile (default 5 m × 5 m, world frame, metres) the plane is fitted on the *l
 of every (x, y) column in the tile, so canopies and walls do not pull the plane up; a plane whose
 normal leans more than ``max_slope_deg`` from vertical is refused. Tiles with fewer than
 ``min_columns`` columns (or a refused plane) borrow the plane of the nearest fitted tile within
-``borrow_rings`` tiles, else use a level plane at the 10th percentile of their lowest points.
-Planes are cached per tile and refitted only for tiles marked dirty (voxels added or evicted there).
-
-The ground height at (x, y) blends the planes of the four tiles whose centres surround the point,
-bilinearly (``blend``, default on; a neighbour without a plane gives its weight to the others), so
-the ground is continuous across tile borders: with one plane per tile alone, two neighbours' fits
-that disagree by a few centimetres (or a borrowed plane beside a fitted one) made a step at every
-such border, which the slope and step layers showed as walls on flat ground. Inside a tile, away
-from its borders, the blend is its own plane; where the blend mixes planes, a tile whose plane
-changes also moves the ground of its eight neighbours' nearer halves (:meth:`take_changed`).
+``borrow_rings`` tiles, else use a level plane at the 10th percentile of their lowest points. So
+sloped and uneven fields get a piecewise-planar ground. Planes are cached per tile and refitted only
+for tiles marked dirty (voxels added or evicted there).
 """
 from __future__ import annotations
 
@@ -33,7 +26,6 @@ class GroundSettings:
     borrow_rings: int = 2
     seed: int = 0
     refit_change: float = 0.1       # a dirty tile is refitted when its column count changed by this fraction
-    blend: bool = True              # bilinear blend of the 4 nearest tiles' planes (continuous ground)
 
 
 def lowest_per_column(ijk: np.ndarray) -> np.ndarray:
@@ -190,12 +182,8 @@ class GroundModel:
                 self.changed.add(t)
 
     def take_changed(self) -> set[tuple[int, int]]:
-        """The tiles whose ground height may have changed since the last call (and forget them): those
-        whose plane changed, came or went, and with ``blend`` their eight neighbours (the blend reads
-        a tile's plane up to half a tile into each of them)."""
+        """The tiles whose plane changed since the last call (and forget them)."""
         got, self.changed = self.changed, set()
-        if self.s.blend and got:
-            got = {(x + dx, y + dy) for x, y in got for dx in (-1, 0, 1) for dy in (-1, 0, 1)}
         return got
 
     def _plane_of(self, t: tuple[int, int]) -> np.ndarray:
@@ -211,34 +199,13 @@ class GroundModel:
         return np.array([0.0, 0.0, 1.0, -self.level[t]])
 
     def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Ground z (m) at world (x, y): NaN where the tile containing it has no plane; else its plane,
-        or with ``blend`` the bilinear blend of the planes of the four tiles whose centres surround
-        (x, y), each evaluated at (x, y) (module docstring)."""
+        """Ground z (m) at world (x, y) from the plane of the tile containing it; NaN without one."""
         x = np.asarray(x, np.float64)
         y = np.asarray(y, np.float64)
-        own = self._plane_height(x, y, *self.tile_of(x, y))
-        if not self.s.blend or not self.planes:
-            return own
-        T = self.s.tile_m
-        u, v = x / T - 0.5, y / T - 0.5  # in tile-centre units: tile (i, j) has its centre at (i, j)
-        i0, j0 = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
-        fu, fv = u - i0, v - j0
-        num = np.zeros(x.shape)
-        den = np.zeros(x.shape)
-        for di, dj, w in ((0, 0, (1 - fu) * (1 - fv)), (1, 0, fu * (1 - fv)), (0, 1, (1 - fu) * fv), (1, 1, fu * fv)):
-            z = self._plane_height(x, y, i0 + di, j0 + dj)
-            ok = np.isfinite(z)
-            num[ok] += w[ok] * z[ok]
-            den[ok] += w[ok]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            blended = num / den
-        return np.where(np.isfinite(own) & (den > 0), blended, own)
-
-    def _plane_height(self, x: np.ndarray, y: np.ndarray, tx: np.ndarray, ty: np.ndarray) -> np.ndarray:
-        """z (m) at world (x, y) of the plane of tile (tx, ty) (arrays alike); NaN where it has none."""
         out = np.full(x.shape, np.nan)
         if not self.planes:
             return out
+        tx, ty = self.tile_of(x, y)
         if self._lut is None or self._lut[0] != self.version:
             keys = np.array(list(self.planes), np.int64).reshape(-1, 2)
             P = np.array(list(self.planes.values()))
