@@ -25,6 +25,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--radius", type=float, default=15.0, help="judge cells within this many metres of the robot")
     p.add_argument("--tol", type=float, default=0.2, help="obstacle position tolerance (m)")
     p.add_argument("--all-grids", action="store_true", help="score every grid, not only the last one")
+    p.add_argument("--rebuild", action="store_true",
+                   help="score the last grid the map keeper and grid publisher rebuild offline from the outputs' fusion "
+                        "clouds and poses (deploy/grid_rebuild.py: deterministic, for comparing builds and options)")
+    p.add_argument("--grid-opt", action="append", default=[], metavar="KEY=VALUE",
+                   help="with --rebuild: a grid publisher option (repeatable)")
+    p.add_argument("--keeper-opt", action="append", default=[], metavar="KEY=VALUE",
+                   help="with --rebuild: a map keeper option (repeatable)")
 
 
 def frames(path: Path, key: str):
@@ -36,8 +43,9 @@ def frames(path: Path, key: str):
 
 
 def score_grids(recording: Path, outputs: Path, robot: str = "r1", radius_m: float = 15.0, tol_m: float = 0.2,
-                every: bool = False) -> dict:
-    """Truth scores of the last grid (``every``: of each grid, and their mean) of ``outputs``."""
+                every: bool = False, grids: list | None = None) -> dict:
+    """Truth scores of the last grid (``every``: of each grid, and their mean) of ``outputs``, or of
+    ``grids`` (Grid frames) when given (``outputs`` still gives the poses)."""
     from common.keys import Keys
     from deploy import metrics as M
 
@@ -45,7 +53,8 @@ def score_grids(recording: Path, outputs: Path, robot: str = "r1", radius_m: flo
     truth = next(iter(frames(recording, k.topic("truth_grid"))), None)
     truth_poses = list(frames(recording, k.topic("truth_pose")))
     est = list(frames(outputs, k.topic("odom_pose")))
-    grids = list(frames(outputs, k.topic("grid")))
+    if grids is None:
+        grids = list(frames(outputs, k.topic("grid")))
     if truth is None or not grids or not est:
         return {"reason": "no truth/grid" if truth is None else "no grid output" if not grids else "no odom/pose"}
     poses = {p.stamp_ns: p for p in est}
@@ -80,7 +89,21 @@ def score_grids(recording: Path, outputs: Path, robot: str = "r1", radius_m: flo
 def main(args: argparse.Namespace) -> int:
     from common.bench_report import write_json
 
-    res = score_grids(Path(args.recording), Path(args.outputs), args.robot or "r1", args.radius, args.tol, args.all_grids)
+    grids = None
+    if args.rebuild:
+        from common.cli import config_from_args
+        from deploy.grid_rebuild import rebuild_last_grid
+
+        def opts(pairs: list[str]) -> dict[str, str]:
+            bad = [p for p in pairs if "=" not in p]
+            if bad:
+                raise ValueError(f"expected KEY=VALUE, got {bad[0]!r}")
+            return dict(p.split("=", 1) for p in pairs)
+
+        g = rebuild_last_grid(Path(args.outputs), config_from_args(args), opts(args.keeper_opt), opts(args.grid_opt))
+        grids = [g] if g is not None else []
+    res = score_grids(Path(args.recording), Path(args.outputs), args.robot or "r1", args.radius, args.tol, args.all_grids,
+                      grids=grids)
     last = res.get("last", res)
     for key in ("cells", "obstacle_precision", "obstacle_recall", "grass_called_obstacle", "bare_ground_called_obstacle",
                 "ground_z_mae_m", "grass_density_median_kg_m2", "classified_fraction", "mover_cells", "mover_called_obstacle",

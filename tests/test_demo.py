@@ -84,6 +84,27 @@ def _pose(seq: int, xy, yaw: float = 0.0, stamp_ns: int | None = None):
                 T_world_lidar=make_T(rot_z(yaw), [xy[0], xy[1], 0.0]))
 
 
+def test_the_offline_grid_rebuild_is_deterministic_and_scores_like_the_live_grid(demo):
+    """deploy/grid_rebuild.py: the demo's recorded clouds and poses through the keeper and grid
+    publisher in one process give the same grid twice, on the live last grid's lattice."""
+    import numpy as np
+
+    from deploy.bench_grid_truth import frames, score_grids
+    from deploy.grid_rebuild import rebuild_last_grid
+
+    r, out = demo
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-5000:]
+    live = list(frames(out / "outputs.mcap", "tta/r1/grid"))[-1]
+    a, b = rebuild_last_grid(out / "outputs.mcap"), rebuild_last_grid(out / "outputs.mcap")
+    assert a is not None and a.stamp_ns == live.stamp_ns and a.resolution_m == live.resolution_m
+    assert set(a.layers) == set(live.layers) and (a.layers["known"] > 0.5).sum() > 0.5 * (live.layers["known"] > 0.5).sum()
+    for k in a.layers:
+        np.testing.assert_array_equal(a.layers[k], b.layers[k], err_msg=k)
+    rec = next((out.parent / "recordings").glob("park-*.mcap"))
+    scores = score_grids(rec, out / "outputs.mcap", grids=[a])["last"]
+    assert scores.get("cells", 0) > 0 and scores.get("ground_z_mae_m") is not None, scores
+
+
 def test_binary_scores_match_hand_counts():
     import numpy as np
 

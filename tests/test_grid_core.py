@@ -250,3 +250,18 @@ def test_slope_and_step_layers_follow_the_ground_planes():
     col = int(np.floor((0.0 - origin[0]) / 0.1))  # the border x = 0
     assert np.nanmedian(L2["step_m"][:, col - 1:col + 1].max(axis=1)) > 0.2
     assert np.nanmedian(L2["step_m"][:, col + 10]) < 0.05
+
+
+def test_ground_refit_takes_the_longest_waiting_tiles_first_then_the_nearest():
+    """Tiles round a moving robot are dirty again at every queueing round; the far tile queued first
+    must still get its turn (nearest first alone starved it for good)."""
+    from services.grid_publisher.ground_refit import due_tiles
+
+    far = (8, 8)
+    near = [(0, 0), (0, 1), (1, 0), (1, 1), (-1, 0)]
+    queue = {far, *near}
+    queued_at = {far: 1, **{t: 2 for t in near}}
+    got = due_tiles(queue, queued_at, np.array([2.5, 2.5]), 3, 5.0)
+    assert got[0] == far and set(got[1:]) <= set(near) and len(got) == 3
+    assert got[1] == (0, 0)  # among the same round, nearest the robot first
+    assert sorted(due_tiles({far, (0, 0)}, queued_at, None, 8, 5.0)) == sorted([far, (0, 0)])  # few: all of them

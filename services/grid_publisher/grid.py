@@ -67,7 +67,7 @@ class GridSettings:
     ground_tol_m: float | None = None  # fixed ground band (m); None: adaptive per tile, see ground_band.tile_bands()
     max_ground_tol_m: float = 0.35     # cap of the adaptive band
     ground_refit_s: float = 2.0        # dirty ground tiles are queued for a refit at most this often (the ground changes slowly)
-    ground_refit_tiles: int = 4        # ... and at most this many queued tiles, nearest the robot first, are refitted per build
+    ground_refit_tiles: int = 8        # ... and at most this many queued tiles, longest waiting first, are refitted per build
     min_hits: int = 1
     incremental: bool = True           # False: every build recomputes the window from all voxels (the reference)
     ground: GroundSettings = field(default_factory=GroundSettings)
@@ -476,8 +476,11 @@ class GridBuilder:
         if self._rebuild:
             self._reset_world()
         entering = self._set_active(self._active_for(K, n))
-        changed = set(self._active_keys(np.array(sorted(changed_tiles), np.int64)).tolist())
-        self._refresh_ground_z(changed)
+        keys = np.array(sorted(changed_tiles), np.int64)
+        changed = set(self._active_keys(keys).tolist())
+        # ground_z also of the world box's one-cell ring round the active tiles, which lies in their
+        # neighbours: the slope and step of the active edge cells read it
+        self._refresh_ground_z(set(self._active_keys(keys, grow=1).tolist()))
         dcols, mijk = self._take_touched()
         self._rebuild = False
         full = changed | entering  # tiles whose every cell is recomputed
@@ -512,12 +515,12 @@ class GridBuilder:
         self._dirty_cols, self._member_cols = [], []
         return dcols, mijk
 
-    def _active_keys(self, keys: np.ndarray) -> np.ndarray:
-        """The tile keys among ``keys`` that are active."""
+    def _active_keys(self, keys: np.ndarray, grow: int = 0) -> np.ndarray:
+        """The tile keys among ``keys`` that are active (``grow``: or within that many tiles of them)."""
         tx0, tx1, ty0, ty1 = self._act
         x = (keys + TILE_KEY // 2) // TILE_KEY
         y = keys - x * TILE_KEY
-        return keys[(x >= tx0) & (x <= tx1) & (y >= ty0) & (y <= ty1)]
+        return keys[(x >= tx0 - grow) & (x <= tx1 + grow) & (y >= ty0 - grow) & (y <= ty1 + grow)]
 
     def _cells_of(self, ij: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World cells (R, C) of the sub-samples of the voxels (or columns) ``ij`` (M, ≥2), per voxel

@@ -18,10 +18,27 @@ from services.grid_publisher.ground_band import TILE_KEY
 from services.grid_publisher.voxel_store import VoxelStore
 
 
+def due_tiles(queue: set[tuple[int, int]], queued_at: dict[tuple[int, int], int], robot_xy: np.ndarray | None,
+              n: int, tile_m: float) -> list[tuple[int, int]]:
+    """The ``n`` (at least 1) tiles of ``queue`` to refit now: those waiting since the earliest
+    queueing round (``queued_at``) first, nearest ``robot_xy`` (world metres) among those. Nearest
+    first alone starved the far tiles: the tiles round a moving robot are dirty again at every round,
+    so a far tile kept the plane of its first few columns (docs/benchmarks.md §9.1)."""
+    take = sorted(queue)
+    n = max(1, int(n))
+    if len(take) <= n:
+        return take
+    c = np.array(take, np.float64) * tile_m + 0.5 * tile_m
+    xy = np.zeros(2) if robot_xy is None else np.asarray(robot_xy, np.float64)
+    since = np.array([queued_at.get(k, 0) for k in take], np.int64)
+    order = np.lexsort((((c - xy) ** 2).sum(axis=1), since))[:n]
+    return [take[i] for i in order]
+
+
 class GroundRefit:
     """The refit schedule of ``ground``'s tiles from the voxels of ``store``: dirty tiles are queued
-    at most every ``refit_s`` seconds and ``refit_tiles`` of the queue, nearest the robot first,
-    are refitted per build."""
+    at most every ``refit_s`` seconds and ``refit_tiles`` of the queue, the longest waiting first
+    (:func:`due_tiles`), are refitted per build."""
 
     def __init__(self, ground: GroundModel, store: VoxelStore, refit_s: float, refit_tiles: int):
         self.ground, self.store = ground, store
@@ -30,6 +47,8 @@ class GroundRefit:
         self.all_dirty = True                           # refit every tile at the next run
         self.last_refit = -1e18                         # time.monotonic() of the last queueing
         self.queue: set[tuple[int, int]] = set()        # dirty tiles due for a refit, a few per build
+        self.queued_at: dict[tuple[int, int], int] = {}  # tile -> the queueing round it has waited since
+        self.rounds = 0
 
     def everything(self) -> None:
         """Every tile is refitted at the next :meth:`run` (a new map, a full update)."""
@@ -54,8 +73,8 @@ class GroundRefit:
 
     def run(self, robot_xy: np.ndarray | None = None) -> None:
         """Refit ground planes: tiles never seen at once; the other dirty tiles every
-        ``ground_refit_s``, queued and refitted ``ground_refit_tiles`` per build, nearest to
-        ``robot_xy`` first. (Refitting every dirty tile in one build — one RANSAC each, then every
+        ``ground_refit_s``, queued and refitted ``ground_refit_tiles`` per build, the longest
+        waiting first and nearest to ``robot_xy`` among those. (Refitting every dirty tile in one build — one RANSAC each, then every
         cell of the tiles whose plane moved — made one build per period many times slower than the
         others, and that build's wait was the pipeline's latency tail; docs/benchmarks.md §9.)"""
         vs = self.store.voxel_size_m
@@ -64,7 +83,7 @@ class GroundRefit:
             low = ijk[lowest_of_sorted(ijk)]
             self.ground.refit((low + 0.5) * vs, None)
             self.all_dirty = False
-            self.dirty, self.queue = set(), set()
+            self.dirty, self.queue, self.queued_at = set(), set(), {}
             self.last_refit = time.monotonic()
             return
         dirty = self.dirty or set()
@@ -73,25 +92,24 @@ class GroundRefit:
             self._refit_tiles(self.tile_ijk(new_tiles), new_tiles)
             dirty -= new_tiles
             self.queue -= new_tiles
+            for k in new_tiles:
+                self.queued_at.pop(k, None)
         now = time.monotonic()
         if dirty and now - self.last_refit >= self.refit_s:
             self.last_refit = now
+            self.rounds += 1
+            for t in dirty - self.queue:
+                self.queued_at[t] = self.rounds
             self.queue |= dirty
             dirty = set()
         self.dirty = dirty
         if not self.queue:
             return
-        take = sorted(self.queue)
-        n = max(1, int(self.refit_tiles))
-        if len(take) > n:
-            t = self.ground.s.tile_m
-            c = np.array(take, np.float64) * t + 0.5 * t
-            xy = np.zeros(2) if robot_xy is None else np.asarray(robot_xy, np.float64)
-            near = np.argsort(((c - xy) ** 2).sum(axis=1), kind="stable")[:n]
-            take = [take[i] for i in near]
-        tiles = set(take)
+        tiles = set(due_tiles(self.queue, self.queued_at, robot_xy, int(self.refit_tiles), self.ground.s.tile_m))
         self._refit_tiles(self.tile_ijk(tiles), tiles)
         self.queue -= tiles
+        for k in tiles:
+            self.queued_at.pop(k, None)
 
     def tile_ijk(self, tiles: set[tuple[int, int]]) -> np.ndarray:
         """The voxels (ijk, key order) whose centres lie in ``tiles``, found by key ranges — one

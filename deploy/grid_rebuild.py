@@ -1,0 +1,76 @@
+"""The map keeper and the grid publisher re-run offline on a run's recorded fusion clouds and poses,
+in one process and without Zenoh: ``tta bench grid-truth --rebuild`` (deploy/bench_grid_truth.py).
+
+A live run's grid depends on timing (which clouds the stages shed, when the ground is refitted, which
+scan met which camera frame), so two live runs of one build differ by more than many changes make. The
+rebuild feeds the same clouds and poses, in recorded order, through the real service objects (their
+inboxes and handlers, :class:`common.service.Runner` without a session), a map update straight after
+each cloud, with nothing shed and the ground refitted at every build: the same outputs and options
+always give the same last grid, so two builds or two option sets compare on equal terms.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from common.codec import decode
+from common.config import TtaConfig
+from common.frames import Grid
+from common.keys import Keys
+from common.recording import read_recording
+from common.service import InputCounters, Runner
+
+
+class _Capture:
+    """A publisher stand-in that keeps what a service put."""
+
+    def __init__(self) -> None:
+        self.sent: list[bytes] = []
+
+    def put(self, payload, attachment=None) -> None:
+        self.sent.append(bytes(payload))
+
+
+def _runner(svc) -> Runner:
+    r = Runner(svc, session=None)
+    for name in svc.inputs:  # what Runner.start does, without a session
+        svc.counters.per_input[name] = InputCounters()
+    svc.setup()
+    svc._publishers = {name: _Capture() for name in svc.outputs}
+    return r
+
+
+def _drain(r: Runner) -> None:
+    while (item := r.inbox.pop(0.0)) is not None:
+        r.handle(*item)
+
+
+def rebuild_last_grid(outputs: Path, cfg: TtaConfig | None = None, keeper_opts: dict | None = None,
+                      grid_opts: dict | None = None) -> Grid | None:
+    """The last grid the keeper and the grid publisher build from ``outputs``' ``fusion/cloud`` and
+    ``odom/pose`` frames (a ``tta demo`` outputs.mcap), with the services' options ``keeper_opts`` /
+    ``grid_opts`` (the ``--opt`` names); None when nothing was built."""
+    from services.grid_publisher.node import GridPublisher
+    from services.map_keeper.node import MapKeeperService
+
+    cfg = cfg or TtaConfig()
+    keys = Keys(cfg.robot)
+    keeper = MapKeeperService(cfg, {"max_lag_ms": 0, **(keeper_opts or {})})
+    grid = GridPublisher(cfg, {"max_lag_ms": 0, "max_hz": 1e6, **(grid_opts or {})})
+    kr, gr = _runner(keeper), _runner(grid)
+    grid.builder.refit.refit_s = 0.0  # refit at every build: no wall-clock schedule
+    updates, grids = keeper._publishers["update"].sent, grid._publishers["grid"].sent
+    pose_key, cloud_key = keys.topic("odom_pose"), keys.topic("fusion_cloud")
+    fed = 0
+    for m in read_recording(outputs, [pose_key, cloud_key]):
+        if m.key == pose_key:
+            kr.inbox.push("pose", m.data, 0)
+            gr.inbox.push("odom_pose", m.data, 0)
+        else:
+            kr.inbox.push("cloud", m.data, 0)
+        _drain(kr)
+        for u in updates[fed:]:
+            gr.inbox.push("map_update", u, 0)
+        fed = len(updates)
+        _drain(gr)
+    keeper.close()
+    return decode(grids[-1], Grid) if grids else None
