@@ -8,11 +8,13 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from replay.sim.park import build_park
+from replay.sim.safety import build_safety
 from replay.sim.scene import Scene
 
 #: scene name -> function(seed) building it
 LAYOUTS: dict[str, Callable[..., Scene]] = {
     "park": build_park,
+    "safety": build_safety,
 }
 
 

@@ -1,6 +1,6 @@
 """Materials of the simulated field, each with a REAL reflectance spectrum.
 
-Two sources, never invented curves:
+Three sources, never invented curves:
 
 - MUUFL Gulfport ASD field spectra (``common.spectra.load_muufl``; Gader et al. 2013, MIT): one
   measured sample per object instance, drawn with the scene's seeded rng.
@@ -8,6 +8,12 @@ Two sources, never invented curves:
   dry/wet soil spectra) for vegetation canopies whose chlorophyll (cab, µg/cm²), equivalent water
   thickness (cw, cm), dry matter (cm, g/cm²) and leaf-area index (lai, m²/m²) are drawn per object
   from agronomically plausible ranges.
+
+- the Kubelka–Munk colorant model of ``common.pigments`` (:class:`Pigment`) for painted, dyed and
+  pigmented things no measured set here has (green paint, khaki cloth, green tarpaulin): each
+  instance one draw of the named family's pigment parameters, seeded by the scene's rng. The same
+  model (other draws) is in the fusion service's safety set, so a scene of them is not an
+  independent test of a model fitted on those draws.
 
 All spectra are reflectance 0..1 on :data:`WAVELENGTHS_NM` (400–1000 nm, 1 nm): the range both
 sources cover, wide enough for the CMS-V bands (550–830 nm) and the LiDAR's 905 nm.
@@ -50,11 +56,18 @@ class Prosail:
 
 
 @dataclass(frozen=True)
+class Pigment:
+    """A painted / dyed material: one draw of ``family`` (``common.pigments.FAMILIES``) per instance."""
+
+    family: str
+
+
+@dataclass(frozen=True)
 class Material:
     """A named material: its spectral source and the paper class it usually stands for."""
 
     name: str
-    source: Muufl | Prosail
+    source: Muufl | Prosail | Pigment
     class_name: str
     description: str = ""
 
@@ -89,6 +102,12 @@ MATERIALS: dict[str, Material] = dict([
     _m("cloth_blue", Muufl(("BlueCloth",)), "Pedestrian", "blue cloth"),
     _m("cloth_green", Muufl(("GreenCloth",)), "Pedestrian", "green cloth"),
     _m("cloth_red", Muufl(("RedCloth",)), "Pedestrian", "red cloth"),
+    # plant-like colours on solid things (the safety scenario); no measured spectrum of them is shipped
+    _m("green_paint", Pigment("chromium_oxide_green"), "Obstacle",
+       "green-painted post: chromium oxide green paint (Kubelka–Munk, NIR-bright like leaves)"),
+    _m("green_tarpaulin", Pigment("green_tarpaulin"), "Obstacle",
+       "green PE/PVC tarpaulin: phthalocyanine pigment with carbon black (Kubelka–Munk)"),
+    _m("cloth_khaki", Pigment("khaki_olive_textile"), "Pedestrian", "khaki / olive cotton, vat dyes (Kubelka–Munk)"),
 ])
 
 
@@ -137,6 +156,12 @@ def draw_spectrum(material: str, rng: np.random.Generator) -> SpectrumDraw:
         R = _muufl_on_grid(key)
         j = int(rng.integers(R.shape[1]))
         refl, info = R[:, j], {"source": "muufl", "material": key, "sample": j}
+    elif isinstance(src, Pigment):
+        from common.pigments import pigment_spectra
+
+        seed = int(rng.integers(2**31))
+        refl = pigment_spectra(src.family, 1, seed, WAVELENGTHS_NM)[:, 0]
+        info = {"source": "pigment_model", "model": "Kubelka-Munk (common.pigments)", "family": src.family, "seed": seed}
     else:
         params = {k: float(rng.uniform(*getattr(src, k))) for k in ("n", "cab", "car", "cbrown", "cw", "cm", "lai", "lidfa", "psoil")}
         refl, info = prosail_spectrum(params), {"source": "prosail", "model": "PROSPECT-D+4SAIL",

@@ -153,6 +153,14 @@ def write_frames(path: Path, frames: Iterator[tuple[str, Frame]], metadata: dict
 class ParkScenario:
     """The ``park`` field: the robot drives the track for ``seconds`` ending at the designed final pose."""
 
+    #: the layout (replay.sim.layouts) this scenario drives through
+    scene_name = "park"
+    #: a pedestrian walks across the track when ``params.walker`` (park only)
+    has_walker = True
+
+    def scene_options(self) -> dict:
+        return {"track_vegetation": self.params.track_vegetation}
+
     def __init__(self, params: SimParams):
         from replay.sim.layouts import build_scene
         from replay.sim.lidar import T_ROBOT_LIDAR, XT32
@@ -164,10 +172,10 @@ class ParkScenario:
         self.T_robot_lidar = T_ROBOT_LIDAR
         check_spectra_available()
         t0 = time.perf_counter()
-        self.scene = build_scene("park", p.seed, track_vegetation=p.track_vegetation)
+        self.scene = build_scene(self.scene_name, p.seed, **self.scene_options())
         self.drive = self._drive_profile() if p.physics else None
         self.trajectory = Trajectory(self.scene.path, self.scene.terrain, p.speed_m_s, p.seconds, profile=self.drive)
-        if p.walker:
+        if p.walker and self.has_walker:
             self._add_walker()
         self.n_scans = int(np.floor(p.seconds * p.lidar_rate_hz + 1e-9))
         if self.n_scans < 1:
@@ -178,7 +186,7 @@ class ParkScenario:
             from replay.sim.camera import render_camera_frames
 
             self.render_camera = render_camera_frames
-        log.info("sim scene=park seed=%d objects=%d build_s=%.2f scans=%d camera=%s", p.seed, len(self.scene.objects),
+        log.info("sim scene=%s seed=%d objects=%d build_s=%.2f scans=%d camera=%s", self.scene_name, p.seed, len(self.scene.objects),
                  time.perf_counter() - t0, self.n_scans, self.render_camera is not None)
 
     def _drive_profile(self):
@@ -343,9 +351,25 @@ class ParkScenario:
         return self.T_world_lidar(np.array([self.params.seconds]))[0]
 
 
+class SafetyScenario(ParkScenario):
+    """The ``safety`` field (replay/sim/safety.py): a straight drive (``tta demo``: 10 s) towards solid
+    things with plant-like spectra — a green-painted post, a green tarpaulin on a frame, persons in green
+    and in khaki — beside tall grass and bushes; their truth is ¬Plants. Written as the park (same keys,
+    drive physics), without the walking pedestrian; ``track_vegetation`` is not offered."""
+
+    scene_name = "safety"
+    has_walker = False
+
+    def scene_options(self) -> dict:
+        if self.params.track_vegetation:
+            raise ValueError("sim: track_vegetation is a park option; the safety scenario has none")
+        return {}
+
+
 #: scenario name -> factory(params) -> Scenario
 SCENARIOS: dict[str, Callable[[SimParams], Scenario]] = {
     "park": ParkScenario,
+    "safety": SafetyScenario,
 }
 
 # --- other scenarios register here ---------------------------------------------------------------

@@ -8,7 +8,7 @@ Four sources (``services/fusion/data/PROVENANCE.md`` says where each comes from)
   roads, paints, metal, tiles, …), each category split into halves the same way;
 - ``cie_tcs`` — the CIE 1995 test colour samples (Munsell paint chips, skin) from ``colour-science``:
   never used for fitting;
-- ``pigment_model`` — Kubelka–Munk reflectances R∞ = 1 + q − √(q² + 2q), q = K/S, of green and
+- ``pigment_model`` — (``common/pigments.py``) Kubelka–Munk reflectances R∞ = 1 + q − √(q² + 2q), q = K/S, of green and
   khaki colorants with absorption bands where the pigments have them (:data:`FAMILIES`): chromium
   oxide and phthalocyanine green paints, dyed cotton, pigmented tarpaulin over dark backing — fitted
   on draws of seed ``FIT_SEED``; other draws (``HELD_SEED``) and three whole families
@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from common.config import CLASS_NAMES
+from common.pigments import FAMILIES, PIGMENT_WL, pigment_spectra  # noqa: F401  (the model lives in common/)
 from common.spectra import band_responses, load_muufl, read_spectra_npz
 from services.fusion.muufl_set import (
     RGB_CENTRES_NM,
@@ -39,7 +40,6 @@ from services.fusion.muufl_set import (
 
 ARTIFICIAL_NPZ = Path(__file__).resolve().parent / "data" / "artificial_spectra.npz"
 FIT_SEED, HELD_SEED = 2401, 2402
-PIGMENT_WL = np.arange(450.0, 901.0, 1.0)
 
 #: Santa Barbara category -> the paper's class
 SB_CLASS = {"road": "Track", "asphalt": "Track", "parking_lot": "Track", "sidewalk": "Track", "driveway": "Track",
@@ -48,56 +48,7 @@ SB_CLASS = {"road": "Track", "asphalt": "Track", "parking_lot": "Track", "sidewa
             "paint": "Obstacle", "manhole": "Obstacle", "other": "Obstacle", "mixed": "Building"}
 MUUFL_CLOTH = ("BlackCloth", "BlueCloth", "GreenCloth", "RedCloth")
 
-#: Kubelka–Munk colorant families: class, scattering S(λ) = s·(λ/600)^−p, flat absorption k0 (binder,
-#: carbon black), absorption bands (centre nm, width σ nm, strength) and an optional blue/yellow edge
-#: K += e·exp(−(λ − 450)/L); each parameter a (low, high) range drawn uniformly per spectrum.
-FAMILIES: dict[str, dict] = {
-    # Cr2O3 (PG17): ligand-field bands near 600 nm (and 450); NIR-bright
-    "chromium_oxide_green": {"cls": "Obstacle", "s": (0.8, 1.5), "p": (0.5, 1.5), "k0": (0.005, 0.05),
-                             "bands": [((592, 612), (35, 50), (1.5, 6.0))], "edge": ((0.5, 3.0), (25, 50))},
-    # phthalocyanine green (PG7/PG36): Q band 620–720 nm, transparent in the NIR
-    "phthalo_green": {"cls": "Obstacle", "s": (0.5, 1.5), "p": (0.5, 2.0), "k0": (0.005, 0.08),
-                      "bands": [((625, 645), (20, 35), (2.0, 10.0)), ((690, 715), (15, 30), (1.0, 6.0))],
-                      "edge": ((0.5, 4.0), (20, 40))},
-    # cotton dyed with a blue + a yellow reactive dye: blue dye band 580–670, NIR transparent
-    "green_dyed_cotton": {"cls": "Pedestrian", "s": (1.5, 3.0), "p": (0.2, 1.0), "k0": (0.002, 0.03),
-                          "bands": [((590, 640), (30, 55), (1.0, 8.0))], "edge": ((1.0, 8.0), (20, 45))},
-    # PE/PVC tarpaulin, phthalo pigment with carbon black: low, flat NIR
-    "green_tarpaulin": {"cls": "Obstacle", "s": (0.6, 1.2), "p": (0.5, 1.5), "k0": (0.1, 0.8),
-                        "bands": [((625, 645), (20, 35), (1.0, 6.0)), ((690, 715), (15, 30), (0.5, 3.0))],
-                        "edge": ((0.5, 3.0), (20, 40))},
-    # held out: khaki/olive textile (vat dyes: absorption falling with wavelength, weak red band)
-    "khaki_olive_textile": {"cls": "Pedestrian", "s": (1.2, 2.5), "p": (0.3, 1.2), "k0": (0.01, 0.08),
-                            "bands": [((600, 660), (40, 70), (0.2, 1.5))], "edge": ((1.0, 5.0), (60, 140))},
-    # held out: camouflage paint matched to vegetation in the NIR (Cr2O3 + an absorber near 650–680)
-    "ir_camouflage_paint": {"cls": "Obstacle", "s": (0.8, 1.5), "p": (0.5, 1.5), "k0": (0.01, 0.06),
-                            "bands": [((595, 612), (35, 50), (1.0, 4.0)), ((650, 680), (15, 30), (0.5, 3.0))],
-                            "edge": ((1.0, 4.0), (25, 60))},
-    # held out: artificial turf (PE with phthalo green + yellow, pigment in a translucent polymer)
-    "artificial_turf": {"cls": "Obstacle", "s": (0.3, 0.8), "p": (0.0, 1.0), "k0": (0.01, 0.15),
-                        "bands": [((620, 650), (18, 35), (1.5, 8.0)), ((695, 715), (12, 25), (0.5, 4.0))],
-                        "edge": ((2.0, 8.0), (25, 50))},
-}
 HELD_FAMILIES = ("khaki_olive_textile", "ir_camouflage_paint", "artificial_turf")
-
-
-def pigment_spectra(family: str, n: int, seed: int) -> np.ndarray:
-    """(n_wl, n) Kubelka–Munk reflectances of a :data:`FAMILIES` family on :data:`PIGMENT_WL`."""
-    f = FAMILIES[family]
-    rng = np.random.default_rng(seed + 7919 * list(FAMILIES).index(family))
-    lam = PIGMENT_WL[:, None]
-
-    def u(r):
-        return rng.uniform(r[0], r[1], n)[None, :]
-    S = u(f["s"]) * (lam / 600.0) ** (-u(f["p"]))
-    K = np.broadcast_to(u(f["k0"]), (lam.size, n)).copy()
-    for c, w, a in f["bands"]:
-        K += u(a) * np.exp(-0.5 * ((lam - u(c)) / u(w)) ** 2)
-    if f.get("edge"):
-        e, L = f["edge"]
-        K += u(e) * np.exp(-(lam - 450.0) / u(L))
-    q = K / S
-    return 1.0 + q - np.sqrt(q * q + 2.0 * q)
 
 
 @functools.lru_cache(maxsize=1)
