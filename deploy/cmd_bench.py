@@ -25,6 +25,7 @@ BENCHES: dict[str, str] = {
     "grid-truth": "deploy.bench_grid_truth",
     "selfcal": "deploy.bench_selfcal",
     "sim-spectra": "deploy.bench_sim_spectra",
+    "safety": "deploy.bench_safety",
     "recording": "deploy.bench_recording",
     "sim": "replay.sim.bench",
     "ros2": "services.ros2_bridge.bench",

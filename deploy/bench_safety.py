@@ -1,0 +1,208 @@
+"""Solid green things against tall grass on the ``safety`` scenario: ``tta bench safety --recording REC --outputs OUT``.
+
+``REC`` is a ``safety`` scenario recording (``tta sim --scenario safety``; ``tta demo --scenario safety``
+caches it under ``out/recordings/``), ``OUT`` the pipeline's outputs on it (``tta demo`` writes
+``OUT/outputs.mcap``). Judged on the last grid, aligned with the truth by the odometry pose at the
+grid's own stamp as :func:`deploy.metrics.grid_truth_scores` does, over the grid's observed cells:
+
+- per solid green object of ``layout.safety.solid_green`` (painted post, tarpaulin, persons in green /
+  khaki; truth ¬Plants, 2400 kg/m²): its cells are the truth cells inside its bounding box that the
+  truth calls obstacles; ``density_median_kg_m2`` and ``share_ge_1000`` over the grid cells that fall
+  on them, ``detected`` = the share of those with a grid obstacle within ``--tol`` (target: 1000 kg/m²
+  or more over all of them);
+- tall grass (and, apart, bushes): the truth Plants cells inside each patch's box and not within
+  ``--tol`` of a true obstacle; ``density_median_kg_m2`` and ``share_le_100`` (target: 100 kg/m² or less);
+- paths: for the last ``paths/scores`` and every one published, the candidates whose footprint
+  (the robot profile's rectangle on each pose) covers a solid green object's cells, the chosen one and
+  whether it crosses one (target: never).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--recording", required=True, help="safety scenario recording (truth/scene, truth/grid, truth/pose)")
+    p.add_argument("--outputs", required=True, help="recording of the pipeline's outputs (odom/pose, grid, paths/scores)")
+    p.add_argument("--tol", type=float, default=0.2, help="position tolerance for 'detected' (m)")
+
+
+def _object_cells(truth, desc: dict, ids: list[int], want: str, tol_m: float) -> np.ndarray:
+    """Truth-grid mask of the cells of objects ``ids``: inside their boxes, and truth obstacles
+    (``want`` = solid) or truth Plants not within ``tol_m`` of a truth obstacle (``want`` = plants)."""
+    from scipy.ndimage import binary_dilation
+
+    from common.config import CLASS_NAMES
+    from deploy.metrics import OBSTACLE_KG_M2, PLANT_NAMES, _disc
+
+    dens, cls = truth.layers["density_kg_m2"], truth.layers["class"]
+    res = truth.resolution_m
+    rows, cols = dens.shape
+    X = truth.origin_xy[0] + (np.arange(cols) + 0.5) * res
+    Y = truth.origin_xy[1] + (np.arange(rows) + 0.5) * res
+    box = np.zeros(dens.shape, bool)
+    for i in ids:
+        o = desc["objects"][i]
+        (x0, y0), (x1, y1) = o["bbox_min"][:2], o["bbox_max"][:2]
+        box |= ((Y >= y0) & (Y <= y1))[:, None] & ((X >= x0) & (X <= x1))[None, :]
+    obst = dens >= OBSTACLE_KG_M2
+    if want == "solid":
+        return box & obst
+    plant_ids = [CLASS_NAMES.index(n) for n in PLANT_NAMES]
+    near_obst = binary_dilation(obst, _disc(max(1, int(round(tol_m / res)))))
+    return box & np.isin(cls, plant_ids) & ~near_obst
+
+
+def _footprint_hits(paths_truth: np.ndarray, cells_xy: np.ndarray, length_m: float, width_m: float) -> bool:
+    """Does any pose's footprint (``length_m`` along its yaw × ``width_m``, centred) of one path
+    (P, 3: x, y, yaw in the truth frame) cover a point of ``cells_xy`` (N, 2)?"""
+    if not len(cells_xy):
+        return False
+    d = cells_xy[None, :, :] - paths_truth[:, None, :2]
+    c, s = np.cos(paths_truth[:, 2])[:, None], np.sin(paths_truth[:, 2])[:, None]
+    along, across = d[..., 0] * c + d[..., 1] * s, -d[..., 0] * s + d[..., 1] * c
+    return bool(((np.abs(along) <= length_m / 2) & (np.abs(across) <= width_m / 2)).any())
+
+
+def _paths_in_truth(scores, T: np.ndarray) -> np.ndarray:
+    """(K, P, 3) x, y, yaw of ``scores.paths`` mapped into the truth frame by ``T`` (4×4)."""
+    P = np.asarray(scores.paths, np.float64)
+    xy = P[..., :2] @ T[:2, :2].T + T[:2, 3]
+    if P.shape[-1] >= 3:
+        yaw = P[..., 2] + np.arctan2(T[1, 0], T[0, 0])
+    else:  # (x, y) paths: the segment direction
+        d = np.diff(xy, axis=1, append=xy[:, -1:] + (xy[:, -1:] - xy[:, -2:-1]))
+        yaw = np.arctan2(d[..., 1], d[..., 0])
+    return np.concatenate([xy, yaw[..., None]], axis=-1)
+
+
+def safety_scores(recording: Path, outputs: Path, robot: str = "r1", tol_m: float = 0.2) -> dict:
+    """The figures of the module docstring for one run."""
+    from scipy.ndimage import binary_dilation
+
+    from common.frames import RobotProfile
+    from common.keys import Keys
+    from deploy import metrics as M
+    from deploy.bench_grid_truth import frames
+
+    k = Keys(robot)
+    truth = next(iter(frames(recording, k.topic("truth_grid"))), None)
+    scene = next(iter(frames(recording, k.topic("truth_scene"))), None)
+    truth_poses = list(frames(recording, k.topic("truth_pose")))
+    est = list(frames(outputs, k.topic("odom_pose")))
+    grids = list(frames(outputs, k.topic("grid")))
+    scores = list(frames(outputs, k.topic("paths_scores")))
+    if truth is None or scene is None:
+        return {"reason": "no truth/grid or truth/scene in the recording"}
+    desc = json.loads(scene.json_text)
+    safety = desc.get("layout", {}).get("safety")
+    if safety is None:
+        return {"reason": "the recording is not a safety scenario (no layout.safety)"}
+    masks = {"solid_green": {o["name"]: _object_cells(truth, desc, o["object_ids"], "solid", tol_m) for o in safety["solid_green"]},
+             "tall_grass": {o["name"]: _object_cells(truth, desc, o["object_ids"], "plants", tol_m) for o in safety["tall_grass"]},
+             "bushes": {o["name"]: _object_cells(truth, desc, o["object_ids"], "plants", tol_m) for o in safety["bushes"]}}
+    out: dict = {"grids": len(grids), "scores_published": len(scores)}
+    if grids and est:
+        g = grids[-1]
+        T = M.pose_alignment_at(est, truth_poses, g.stamp_ns)
+        if T is None:
+            out["grid"] = {"reason": "no pose at the grid's stamp"}
+        else:
+            out["grid"] = _grid_figures(g, truth, T, masks, tol_m, binary_dilation, M)
+    else:
+        out["grid"] = {"reason": "no grid output" if not grids else "no odom/pose"}
+    rp = RobotProfile()
+    solid_xy = {}
+    tr = truth.resolution_m
+    for name, m in masks["solid_green"].items():
+        r, c = np.nonzero(m)
+        solid_xy[name] = np.stack([truth.origin_xy[0] + (c + 0.5) * tr, truth.origin_xy[1] + (r + 0.5) * tr], 1)
+
+    def judge(s) -> dict | None:
+        if s.paths is None or not len(s.alpha):
+            return None
+        T = M.pose_alignment_at(est, truth_poses, s.stamp_ns)
+        if T is None:
+            return None
+        P = _paths_in_truth(s, T)
+        crosses = [[n for n, xy in solid_xy.items() if _footprint_hits(P[i], xy, rp.length_m, rp.width_m)]
+                   for i in range(len(P))]
+        return {"alphas": [round(float(a), 4) for a in s.alpha], "chosen": int(s.chosen), "crosses": crosses,
+                "chosen_crosses": crosses[s.chosen] if s.chosen >= 0 else [],
+                "clear_candidates": [i for i, c in enumerate(crosses) if not c]}
+
+    judged = [j for j in (judge(s) for s in scores) if j is not None]
+    if judged:
+        out["paths"] = {"last": judged[-1], "judged": len(judged),
+                        "chosen_crossing_solid": sum(1 for j in judged if j["chosen_crosses"]),
+                        "chosen_per_score": [j["chosen"] for j in judged]}
+    else:
+        out["paths"] = {"reason": "no paths/scores with paths"}
+    return out
+
+
+def _grid_figures(g, truth, T, masks, tol_m, binary_dilation, M) -> dict:
+    est = g.layers["density_kg_m2"]
+    known = g.layers.get("known")
+    _, _, P = M.cell_centres(g, T)
+    tr = truth.resolution_m
+    C = np.floor((P[..., 0] - truth.origin_xy[0]) / tr).astype(np.int64)
+    R = np.floor((P[..., 1] - truth.origin_xy[1]) / tr).astype(np.int64)
+    rows, cols = truth.layers["density_kg_m2"].shape
+    inside = (R >= 0) & (R < rows) & (C >= 0) & (C < cols)
+    obs = inside & (known > 0.5 if known is not None else True)
+    Rc, Cc = np.where(inside, R, 0), np.where(inside, C, 0)
+    pred_near = binary_dilation((est >= M.OBSTACLE_KG_M2) & obs, M._disc(max(1, int(round(tol_m / g.resolution_m)))))
+
+    def figures(mask: np.ndarray, solid: bool) -> dict:
+        on = obs & mask[Rc, Cc]
+        n = int(on.sum())
+        row = {"truth_cells": int(mask.sum()), "grid_cells": n}
+        if not n:
+            return {**row, "reason": "not observed"}
+        v = est[on].astype(np.float64)
+        row["density_median_kg_m2"] = round(float(np.median(v)), 1)
+        if solid:
+            row["share_ge_1000"] = round(float((v >= 1000.0).mean()), 4)
+            row["detected"] = round(float(pred_near[on].mean()), 4)
+        else:
+            row["share_le_100"] = round(float((v <= 100.0).mean()), 4)
+        return row
+
+    res = {kind: {name: figures(m, kind == "solid_green") for name, m in ms.items()} for kind, ms in masks.items()}
+    for kind in ("tall_grass", "bushes"):  # all patches together
+        allm = np.zeros(truth.layers["density_kg_m2"].shape, bool)
+        for m in masks[kind].values():
+            allm |= m
+        res[f"{kind}_all"] = figures(allm, False)
+    res["grid_seq"], res["resolution_m"] = int(g.seq), float(g.resolution_m)
+    return res
+
+
+def main(args: argparse.Namespace) -> int:
+    from common.bench_report import write_json
+
+    res = safety_scores(Path(args.recording), Path(args.outputs), args.robot or "r1", args.tol)
+    grid = res.get("grid", {})
+    for name, row in grid.get("solid_green", {}).items():
+        print(f"{name:22s} median={row.get('density_median_kg_m2')} kg/m² share>=1000={row.get('share_ge_1000')} "
+              f"detected={row.get('detected')} cells={row.get('grid_cells')}")
+    for kind in ("tall_grass_all", "bushes_all"):
+        row = grid.get(kind, {})
+        print(f"{kind:22s} median={row.get('density_median_kg_m2')} kg/m² share<=100={row.get('share_le_100')} "
+              f"cells={row.get('grid_cells')}")
+    paths = res.get("paths", {})
+    if "last" in paths:
+        last = paths["last"]
+        print(f"paths: chosen={last['chosen']} crosses={last['chosen_crosses']} alphas={last['alphas']}")
+        print(f"       candidates crossing: {last['crosses']}; chosen crossing a solid green object in "
+              f"{paths['chosen_crossing_solid']}/{paths['judged']} scores")
+    for key in ("reason",):
+        if key in res:
+            print(res[key])
+    write_json(args.json, {"bench": "safety", "recording": str(args.recording), "outputs": str(args.outputs), **res})
+    return 0
