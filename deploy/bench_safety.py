@@ -139,6 +139,8 @@ def safety_scores(recording: Path, outputs: Path, robot: str = "r1", tol_m: floa
     if judged:
         out["paths"] = {"last": judged[-1], "judged": len(judged),
                         "chosen_crossing_solid": sum(1 for j in judged if j["chosen_crosses"]),
+                        "chosen_crossing_by_object": {n: sum(1 for j in judged if n in j["chosen_crosses"]) for n in solid_xy},
+                        "clear_candidate_available": sum(1 for j in judged if j["clear_candidates"]),
                         "chosen_per_score": [j["chosen"] for j in judged]}
     else:
         out["paths"] = {"reason": "no paths/scores with paths"}
@@ -166,6 +168,10 @@ def _grid_figures(g, truth, T, masks, tol_m, binary_dilation, M) -> dict:
             return {**row, "reason": "not observed"}
         v = est[on].astype(np.float64)
         row["density_median_kg_m2"] = round(float(np.median(v)), 1)
+        for layer, key in (("classified", "classified_share"), ("p_plants", "p_plants_median")):
+            if layer in g.layers:  # why: columns with spectral evidence, and how plant-like it was
+                x = g.layers[layer][on].astype(np.float64)
+                row[key] = round(float((x > 0.5).mean() if layer == "classified" else np.nanmedian(x)), 4)
         if solid:
             row["share_ge_1000"] = round(float((v >= 1000.0).mean()), 4)
             row["detected"] = round(float(pred_near[on].mean()), 4)
@@ -190,17 +196,18 @@ def main(args: argparse.Namespace) -> int:
     grid = res.get("grid", {})
     for name, row in grid.get("solid_green", {}).items():
         print(f"{name:22s} median={row.get('density_median_kg_m2')} kg/m² share>=1000={row.get('share_ge_1000')} "
-              f"detected={row.get('detected')} cells={row.get('grid_cells')}")
+              f"detected={row.get('detected')} cells={row.get('grid_cells')} classified={row.get('classified_share')} "
+              f"p_plants={row.get('p_plants_median')}")
     for kind in ("tall_grass_all", "bushes_all"):
         row = grid.get(kind, {})
         print(f"{kind:22s} median={row.get('density_median_kg_m2')} kg/m² share<=100={row.get('share_le_100')} "
-              f"cells={row.get('grid_cells')}")
+              f"cells={row.get('grid_cells')} classified={row.get('classified_share')} p_plants={row.get('p_plants_median')}")
     paths = res.get("paths", {})
     if "last" in paths:
         last = paths["last"]
         print(f"paths: chosen={last['chosen']} crosses={last['chosen_crosses']} alphas={last['alphas']}")
         print(f"       candidates crossing: {last['crosses']}; chosen crossing a solid green object in "
-              f"{paths['chosen_crossing_solid']}/{paths['judged']} scores")
+              f"{paths['chosen_crossing_solid']}/{paths['judged']} scores {paths['chosen_crossing_by_object']}")
     for key in ("reason",):
         if key in res:
             print(res[key])

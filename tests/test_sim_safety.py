@@ -107,3 +107,15 @@ def test_the_safety_scene_has_no_walker_and_refuses_track_vegetation(safety):
 
     with pytest.raises(ValueError, match="track_vegetation"):
         make_scenario(SimParams(scenario="safety", seconds=1.0, track_vegetation=True, camera=False))
+
+
+def test_the_bench_footprint_covers_what_lies_under_the_robot_rectangle():
+    from deploy.bench_safety import _footprint_hits
+
+    path = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])  # along +x
+    assert _footprint_hits(path, np.array([[1.5, 0.35]]), 1.2, 0.8)      # ahead of the last pose, inside its half width
+    assert not _footprint_hits(path, np.array([[1.7, 0.0]]), 1.2, 0.8)   # beyond the last pose's front
+    assert not _footprint_hits(path, np.array([[0.5, 0.45]]), 1.2, 0.8)  # beside
+    turned = np.array([[0.0, 0.0, np.pi / 2]])
+    assert _footprint_hits(turned, np.array([[0.0, 0.55]]), 1.2, 0.8) and not _footprint_hits(turned, np.array([[0.55, 0.0]]), 1.2, 0.8)
+    assert not _footprint_hits(path, np.zeros((0, 2)), 1.2, 0.8)
