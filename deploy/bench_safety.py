@@ -14,7 +14,8 @@ grid's own stamp as :func:`deploy.metrics.grid_truth_scores` does, over the grid
   ``--tol`` of a true obstacle; ``density_median_kg_m2`` and ``share_le_100`` (target: 100 kg/m² or less);
 - paths: for the last ``paths/scores`` and every one published, the candidates whose footprint
   (the robot profile's rectangle on each pose) covers a solid green object's cells, the chosen one and
-  whether it crosses one (target: never).
+  whether it crosses one (target: never); ``truth_alphas`` / ``truth_chosen``: the same candidates
+  scored on the truth grid (what a perfect grid would make the scorer choose).
 """
 from __future__ import annotations
 
@@ -57,15 +58,15 @@ def _object_cells(truth, desc: dict, ids: list[int], want: str, tol_m: float) ->
     return box & np.isin(cls, plant_ids) & ~near_obst
 
 
-def _footprint_hits(paths_truth: np.ndarray, cells_xy: np.ndarray, length_m: float, width_m: float) -> bool:
-    """Does any pose's footprint (``length_m`` along its yaw × ``width_m``, centred) of one path
-    (P, 3: x, y, yaw in the truth frame) cover a point of ``cells_xy`` (N, 2)?"""
+def _footprint_hits(paths_truth: np.ndarray, cells_xy: np.ndarray, length_m: float, width_m: float) -> int:
+    """How many points of ``cells_xy`` (N, 2) some pose's footprint (``length_m`` along its yaw ×
+    ``width_m``, centred) of one path (P, 3: x, y, yaw in the truth frame) covers (0: none)."""
     if not len(cells_xy):
-        return False
+        return 0
     d = cells_xy[None, :, :] - paths_truth[:, None, :2]
     c, s = np.cos(paths_truth[:, 2])[:, None], np.sin(paths_truth[:, 2])[:, None]
     along, across = d[..., 0] * c + d[..., 1] * s, -d[..., 0] * s + d[..., 1] * c
-    return bool(((np.abs(along) <= length_m / 2) & (np.abs(across) <= width_m / 2)).any())
+    return int(((np.abs(along) <= length_m / 2) & (np.abs(across) <= width_m / 2)).any(axis=0).sum())
 
 
 def _paths_in_truth(scores, T: np.ndarray) -> np.ndarray:
@@ -88,6 +89,7 @@ def safety_scores(recording: Path, outputs: Path, robot: str = "r1", tol_m: floa
     from common.keys import Keys
     from deploy import metrics as M
     from deploy.bench_grid_truth import frames
+    from services.path_scorer.scoring import score_paths
 
     k = Keys(robot)
     truth = next(iter(frames(recording, k.topic("truth_grid"))), None)
@@ -129,11 +131,15 @@ def safety_scores(recording: Path, outputs: Path, robot: str = "r1", tol_m: floa
         if T is None:
             return None
         P = _paths_in_truth(s, T)
-        crosses = [[n for n, xy in solid_xy.items() if _footprint_hits(P[i], xy, rp.length_m, rp.width_m)]
-                   for i in range(len(P))]
+        ref = score_paths(np.ascontiguousarray(P), None, truth.layers["density_kg_m2"].astype(np.float32),
+                          truth.origin_xy, truth.resolution_m, rp)  # the same candidates on the truth grid
+        hits = [{n: _footprint_hits(P[i], xy, rp.length_m, rp.width_m) for n, xy in solid_xy.items()} for i in range(len(P))]
+        crosses = [[n for n, c in h.items() if c] for h in hits]
         return {"alphas": [round(float(a), 4) for a in s.alpha], "chosen": int(s.chosen), "crosses": crosses,
                 "chosen_crosses": crosses[s.chosen] if s.chosen >= 0 else [],
-                "clear_candidates": [i for i, c in enumerate(crosses) if not c]}
+                "crossed_truth_cells": [{n: c for n, c in h.items() if c} for h in hits],
+                "clear_candidates": [i for i, c in enumerate(crosses) if not c],
+                "truth_alphas": [round(float(a), 4) for a in ref.alpha], "truth_chosen": int(ref.chosen)}
 
     judged = [j for j in (judge(s) for s in scores) if j is not None]
     if judged:
@@ -206,7 +212,8 @@ def main(args: argparse.Namespace) -> int:
     if "last" in paths:
         last = paths["last"]
         print(f"paths: chosen={last['chosen']} crosses={last['chosen_crosses']} alphas={last['alphas']}")
-        print(f"       candidates crossing: {last['crosses']}; chosen crossing a solid green object in "
+        print(f"       on the truth grid: chosen={last['truth_chosen']} alphas={last['truth_alphas']}")
+        print(f"       truth cells of solid green objects under each candidate: {last['crossed_truth_cells']}; chosen crossing a solid green object in "
               f"{paths['chosen_crossing_solid']}/{paths['judged']} scores {paths['chosen_crossing_by_object']}")
     for key in ("reason",):
         if key in res:
