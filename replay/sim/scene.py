@@ -392,8 +392,10 @@ class Scene:
             "scene": self.name, "seed": self.seed, "frame": "world", "units": "metres, kg/m², nm",
             "extent_xy": self.extent_xy.tolist(),
             "classes": [c.model_dump() for c in PAPER_CLASSES],
+            # the materials this scene uses (the park uses every one of its time, so its table is unchanged)
             "materials": {k: {"class": m.class_name, "description": m.description,
-                              "source": type(m.source).__name__.lower()} for k, m in MATERIALS.items()},
+                              "source": type(m.source).__name__.lower()} for k, m in MATERIALS.items()
+                          if k in {o.material for o in self.objects}},
             "wavelengths_nm": [float(self.wavelengths_nm[0]), float(self.wavelengths_nm[-1]), 1.0],
             "objects": [o.describe(i) for i, o in enumerate(self.objects)],
             "terrain": self.terrain.describe(),
