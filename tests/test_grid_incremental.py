@@ -26,7 +26,10 @@ def _update(rng, ijk, seq, vs, evicted=None, full=False, hits_max=1) -> MapUpdat
                      density_mean_kg_m2=dens, p_plants=rng.choice(np.array([0.1, 0.5, 0.9], np.float32), m),
                      class_id=rng.integers(0, len(CLASSES), m).astype(np.uint8), last_seen_ns=np.zeros(m, np.int64),
                      evicted_ijk=np.zeros((0, 3), np.int32) if evicted is None else np.asarray(evicted, np.int32).reshape(-1, 3),
-                     class_names=CLASSES, full=full)
+                     class_names=CLASSES, full=full,
+                     # beam counts: solid (many stopped) and porous voxels, with and without evidence
+                     beam_through=rng.choice(np.array([0, 1, 6], np.uint32), m),
+                     beam_stopped=rng.choice(np.array([0, 3, 20], np.uint32), m))
 
 
 def _field(rng, x0, x1, y0, y1, vs):
@@ -66,7 +69,7 @@ def _reobserved(b: GridBuilder, sel: np.ndarray, seq: int, hits_add: int = 1, **
     return MapUpdate(robot="r1", seq=seq, stamp_ns=seq, frame_id="world", voxel_size_m=st.voxel_size_m, ijk=st.ijk()[sel],
                      hits=(st.hits[sel] + hits_add).astype(np.uint32), density_mean_kg_m2=np.full(m, 3.0, np.float32),
                      last_seen_ns=np.full(m, 10**9 * seq, np.int64), evicted_ijk=np.zeros((0, 3), np.int32),
-                     class_names=CLASSES, **f)
+                     class_names=CLASSES, beam_through=st.col("through")[sel], beam_stopped=st.col("stopped")[sel], **f)
 
 
 @pytest.mark.parametrize(("vs", "res", "min_hits", "tol"), [(0.1, 0.1, 1, None), (0.2, 0.1, 1, None),
@@ -132,8 +135,9 @@ def test_a_reobservation_that_changes_no_cell_field_recomputes_no_cell(min_hits)
     cell field, or hits crossing ``min_hits``, recomputes the cells of that voxel."""
     rng = np.random.default_rng(8)
     # evidence_prior_points=0: the densities below are the pooled evidence exactly, without the prior
+    # solid_evidence_min_beams=0: the random beam counts of _update would make some columns solids
     b = GridBuilder(GridSettings(size_m=8.0, min_hits=min_hits, ground_refit_s=0.0, evidence_prior_points=0.0,
-                                 ground=GroundSettings(tile_m=2.0, min_columns=15)))
+                                 solid_evidence_min_beams=0, ground=GroundSettings(tile_m=2.0, min_columns=15)))
     up = _update(rng, _field(rng, -5, 5, -5, 5, 0.1), 0, 0.1)
     up.hits[:] = 5  # all members whatever min_hits is
     b.apply(up)

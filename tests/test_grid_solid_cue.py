@@ -1,7 +1,8 @@
 """The LiDAR-geometry cue of columns without spectral evidence (services/grid_publisher/grid.py
 ``solid_columns``, the keeper's beam counts of services/map_keeper/clearing.py): a solid post seen only
 by the LiDAR stops the beams aimed at it and is an obstacle; a grass tuft seen only by the LiDAR lets a
-good part of them through and stays unclassified; spectral evidence, where there is some, decides."""
+good part of them through and stays unclassified; with spectral evidence, a column that stops enough
+beams is a solid still (a green-painted post), and a porous one keeps what its spectrum says."""
 from __future__ import annotations
 
 import numpy as np
@@ -162,12 +163,18 @@ def test_a_post_seen_only_by_the_lidar_is_an_obstacle_and_a_grass_tuft_is_not():
     assert _post(origin, layers)["density_kg_m2"].max() == 250.0
 
 
-def test_spectral_evidence_wins_over_the_geometric_cue():
-    # the same post, every point with a Grass spectrum: its column is classified and light, whatever
-    # the beams say
+def test_a_post_with_a_plant_spectrum_is_still_a_solid_and_a_grass_tuft_with_one_stays_light():
+    # every point with a Grass spectrum (a green-painted post beside real grass): the post's column
+    # stops the beams like a surface, so it is a solid whatever its spectrum says; the tuft lets them
+    # through, so its spectral evidence decides
     origin, layers = _grid(_update(_drive(spectrum="Grass")))
-    post = _post(origin, layers)
-    assert post["classified"].max() == 1.0 and post["density_kg_m2"].max() < 1000.0
+    post, tuft = _post(origin, layers), _tuft(origin, layers)
+    assert post["classified"].max() == 1.0 and post["density_kg_m2"].max() >= 1000.0
+    seen = (tuft["known"] > 0) & (tuft["max_height"] > 0.2)
+    assert seen.sum() >= 8 and (tuft["density_kg_m2"][seen] < 1000.0).all()
+    # with solid_evidence_min_beams 0 the spectrum decides: the painted post reads as grass
+    origin, layers = _grid(_update(_drive(spectrum="Grass")), solid_evidence_min_beams=0)
+    assert _post(origin, layers)["density_kg_m2"].max() < 1000.0
 
 
 def test_an_update_without_beam_counts_leaves_every_column_as_before():

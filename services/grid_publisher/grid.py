@@ -62,6 +62,9 @@ class GridSettings:
     solid_max_permeability: float = 0.15
     solid_min_beams: int = 8
     solid_kg_m2: float = 2400.0
+    #: the cue over spectral evidence too, with more stopped beams: a column that stops the beams like a
+    #: solid is one whatever its spectrum says (a green-painted post, a tarpaulin; 0: evidence decides)
+    solid_evidence_min_beams: int = 16
     #: a column whose lowest voxel lies this far (m) or less above the tile's ground plane counts heights from it
     local_ground_m: float = 0.2
     ground_tol_m: float | None = None  # fixed ground band (m); None: adaptive per tile, see ground_band.tile_bands()
@@ -85,7 +88,8 @@ class GridBuilder:
 
     def __init__(self, settings: GridSettings | None = None):
         self.s = settings or GridSettings()
-        self.store = VoxelStore(beams_matter=self.s.geometric_cue)
+        self.store = VoxelStore(beams_matter=self.s.geometric_cue,
+                                beams_of_evidence=self.s.geometric_cue and self.s.solid_evidence_min_beams > 0)
         self.ground = GroundModel(self.s.ground)
         #: which ground tiles are refitted when (:class:`~services.grid_publisher.ground_refit.GroundRefit`)
         self.refit = GroundRefit(self.ground, self.store, self.s.ground_refit_s, self.s.ground_refit_tiles)
@@ -223,9 +227,12 @@ class GridBuilder:
         flat["density_kg_m2"][has_ob] = np.where(has_ev[has_ob], post[has_ob], unclassified)
         flat["classified"][has_ob & ~has_ev] = 0.0
         if s.geometric_cue:
-            solid = solid_columns(cell[ob], st.col("through")[v[ob]], st.col("stopped")[v[ob]], ncell,
-                                  s.solid_max_permeability, s.solid_min_beams) & has_ob & ~has_ev
-            flat["density_kg_m2"][solid] = s.solid_kg_m2
+            through, stopped = st.col("through")[v[ob]], st.col("stopped")[v[ob]]
+            solid = solid_columns(cell[ob], through, stopped, ncell, s.solid_max_permeability, s.solid_min_beams) & has_ob & ~has_ev
+            if s.solid_evidence_min_beams > 0:
+                solid |= solid_columns(cell[ob], through, stopped, ncell, s.solid_max_permeability,
+                                       s.solid_evidence_min_beams) & has_ev
+            flat["density_kg_m2"][solid] = np.maximum(flat["density_kg_m2"][solid], s.solid_kg_m2)
         top = np.full(ncell, -np.inf, np.float32)
         np.maximum.at(top, cell[ob], (h[ob] + 0.5 * vs).astype(np.float32))
         flat["max_height"][has_ob] = top[has_ob]

@@ -33,6 +33,11 @@ class Options(ServiceOptions):
                                            "went through them (the rest stopped in them)", ge=0, le=1)
     solid_min_beams: int = option(8, "beams", "and at least this many stopped in them", ge=1)
     solid_kg_m2: float = option(2400.0, "kg/m²", "density of such a column", ge=0)
+    solid_evidence_min_beams: int = option(16, "beams", "a column WITH spectral evidence that stopped at least this "
+                                           "many beams, at most solid_max_permeability through, is a solid too "
+                                           "whatever its spectrum says (a green-painted post, a tarpaulin: the "
+                                           "spectrum can be fooled, an opaque surface is not porous; 0: the "
+                                           "spectral evidence decides)", ge=0)
     robot_height_m: float | None = option(None, "m", "voxels wholly above this height over the ground do not count "
                                           "(none: robot_profile.height_m)", gt=0)
     ground_tol_m: float | None = option(None, "m", "fixed ground band (none: adaptive per tile)", ge=0)

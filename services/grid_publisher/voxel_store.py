@@ -15,8 +15,9 @@ from common.voxel_index import BIAS, SortedIndex, pack_ijk
 # the voxel fields a cell's layers are made of (with ijk and the min_hits membership): a re-observed
 # voxel whose fields here did not change (only its hits / last_seen / mean density did) changes no cell
 _CELL_FIELDS = ("density", "density_up", "weight", "p_plants", "class_id")
-#: ... and the beam counts, which a cell reads only from voxels without raised evidence (density_up
-#: unclassified: the geometric cue of a column without spectral evidence)
+#: ... and the beam counts, which a cell reads from voxels without raised evidence (density_up
+#: unclassified: the geometric cue of a column without spectral evidence) and, with the cue over
+#: evidence on (``beams_of_evidence``), from every voxel
 _BEAM_FIELDS = ("through", "stopped")
 #: the store's ``density`` / ``density_up`` of a voxel without such evidence (NaN in the MapUpdate)
 UNCLASSIFIED = -1.0
@@ -53,12 +54,14 @@ class VoxelStore:
                "p_plants": (np.float32, ()), "class_id": (np.uint8, ()), "hits": (np.uint32, ()),
                "through": (np.uint32, ()), "stopped": (np.uint32, ())}
 
-    def __init__(self, beams_matter: bool = True) -> None:
+    def __init__(self, beams_matter: bool = True, beams_of_evidence: bool = False) -> None:
         self.voxel_size_m: float | None = None
         self.class_names: list[str] = []
         #: a change of a voxel's beam counts recomputes its cells (False: the geometric cue is off,
-        #: nothing reads them; they are still kept)
+        #: nothing reads them; they are still kept) — of voxels without raised evidence only, unless
+        #: ``beams_of_evidence`` (the cue also over spectral evidence reads every voxel's)
         self.beams_matter = beams_matter
+        self.beams_of_evidence = beams_of_evidence
         self.last_membership_ijk = np.zeros((0, 3), np.int64)
         self.last_presence_ijk = np.zeros((0, 3), np.int64)
         self.last_membership_sign = np.zeros(0, np.int8)
@@ -239,7 +242,7 @@ class VoxelStore:
                 beams = np.zeros(len(s), bool)
                 for f in _BEAM_FIELDS:
                     beams |= A[f][s] != vals[f][found]
-                d |= beams & (vals["density_up"][found] < 0)
+                d |= beams if self.beams_of_evidence else beams & (vals["density_up"][found] < 0)
             differs[found] = d
             for f, v in vals.items():
                 A[f][s] = v[found]
