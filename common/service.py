@@ -396,6 +396,17 @@ def _params(query: zenoh.Query) -> dict[str, str]:
         return out
 
 
+class Captured:
+    """An output of a service run without Zenoh (:meth:`Runner.offline`): ``sent`` keeps every
+    (payload, attachment) it was given, in order."""
+
+    def __init__(self) -> None:
+        self.sent: list[tuple[bytes, bytes | None]] = []
+
+    def put(self, payload, attachment=None) -> None:
+        self.sent.append((bytes(payload), attachment))
+
+
 class Runner:
     """Runs one :class:`Service` on a Zenoh session until stopped."""
 
@@ -443,6 +454,23 @@ class Runner:
                 except Exception:
                     pass
         return cb
+
+    @classmethod
+    def offline(cls, service: Service) -> Runner:
+        """``service``'s inbox and handler without a session, set up as :meth:`start` does them
+        (counters, ``setup()``), every output a :class:`Captured`: feed it with ``inbox.push`` and
+        :meth:`drain`, read ``service._publishers[name].sent`` (tests; deploy/grid_rebuild.py)."""
+        r = cls(service, session=None)
+        for name in service.inputs:
+            service.counters.per_input[name] = InputCounters()
+        service.setup()
+        service._publishers = {name: Captured() for name in service.outputs}
+        return r
+
+    def drain(self) -> None:
+        """Handle every frame waiting in the inbox, oldest first (an offline runner's step)."""
+        while (item := self.inbox.pop(0.0)) is not None:
+            self.handle(*item)
 
     def start(self) -> None:
         s = self.s

@@ -17,31 +17,7 @@ from common.config import TtaConfig
 from common.frames import Grid
 from common.keys import Keys
 from common.recording import read_recording
-from common.service import InputCounters, Runner
-
-
-class _Capture:
-    """A publisher stand-in that keeps what a service put."""
-
-    def __init__(self) -> None:
-        self.sent: list[bytes] = []
-
-    def put(self, payload, attachment=None) -> None:
-        self.sent.append(bytes(payload))
-
-
-def _runner(svc) -> Runner:
-    r = Runner(svc, session=None)
-    for name in svc.inputs:  # what Runner.start does, without a session
-        svc.counters.per_input[name] = InputCounters()
-    svc.setup()
-    svc._publishers = {name: _Capture() for name in svc.outputs}
-    return r
-
-
-def _drain(r: Runner) -> None:
-    while (item := r.inbox.pop(0.0)) is not None:
-        r.handle(*item)
+from common.service import Runner
 
 
 def rebuild_last_grid(outputs: Path, cfg: TtaConfig | None = None, keeper_opts: dict | None = None,
@@ -56,7 +32,7 @@ def rebuild_last_grid(outputs: Path, cfg: TtaConfig | None = None, keeper_opts: 
     keys = Keys(cfg.robot)
     keeper = MapKeeperService(cfg, {"max_lag_ms": 0, **(keeper_opts or {})})
     grid = GridPublisher(cfg, {"max_lag_ms": 0, "max_hz": 1e6, **(grid_opts or {})})
-    kr, gr = _runner(keeper), _runner(grid)
+    kr, gr = Runner.offline(keeper), Runner.offline(grid)
     grid.builder.refit.refit_s = 0.0  # refit at every build: no wall-clock schedule
     updates, grids = keeper._publishers["update"].sent, grid._publishers["grid"].sent
     pose_key, cloud_key = keys.topic("odom_pose"), keys.topic("fusion_cloud")
@@ -67,10 +43,10 @@ def rebuild_last_grid(outputs: Path, cfg: TtaConfig | None = None, keeper_opts: 
             gr.inbox.push("odom_pose", m.data, 0)
         else:
             kr.inbox.push("cloud", m.data, 0)
-        _drain(kr)
+        kr.drain()
         for u in updates[fed:]:
-            gr.inbox.push("map_update", u, 0)
+            gr.inbox.push("map_update", u[0], 0)
         fed = len(updates)
-        _drain(gr)
+        gr.drain()
     keeper.close()
-    return decode(grids[-1], Grid) if grids else None
+    return decode(grids[-1][0], Grid) if grids else None

@@ -12,31 +12,14 @@ from common.codec import decode, encode
 from common.config import TtaConfig
 from common.frames import Grid, Pose
 from common.geometry import make_T, rot_z
-from common.service import InputCounters, Runner, unpack_origin
+from common.service import Captured, Runner, unpack_origin
 from services.grid_publisher.node import GridPublisher
 
 
-class _Pub:
-    def __init__(self):
-        self.sent: list[tuple[bytes, object]] = []
-
-    def put(self, payload, attachment=None):
-        self.sent.append((payload, attachment))
-
-
-def _runner(**opts) -> tuple[GridPublisher, Runner, _Pub]:
+def _runner(**opts) -> tuple[GridPublisher, Runner, Captured]:
     svc = GridPublisher(TtaConfig(), {"size_m": 8.0, **opts})
-    r = Runner(svc, session=None)
-    for name in svc.inputs:  # what Runner.start does, without a session
-        svc.counters.per_input[name] = InputCounters()
-    pub = _Pub()
-    svc._publishers = {"grid": pub}
-    return svc, r, pub
-
-
-def _drain(r: Runner) -> None:
-    while (item := r.inbox.pop(0.0)) is not None:
-        r.handle(*item)
+    r = Runner.offline(svc)
+    return svc, r, svc._publishers["grid"]
 
 
 def _pose(x, seq):
@@ -49,13 +32,13 @@ def test_map_updates_queued_together_give_one_grid_with_the_newest_origin_and_a_
     r.inbox.push("odom_pose", encode(_pose(0.0, 0)), 1)
     for k, part in enumerate(np.array_split(ground, 4)):
         r.inbox.push("map_update", encode(update(part, 0.0, seq=k)), 100 + k)
-    _drain(r)
+    r.drain()
     assert len(pub.sent) == 1 and svc.builds == 1 and svc.coalesced == 3
     g = decode(pub.sent[0][0], Grid)
     assert g.layers["known"].sum() > 0.9 * 80 * 80
     assert pub.sent[0][1] is not None  # the origin attachment of the newest map update
     r.inbox.push("map_update", encode(update(ground[:10], 2400.0, seq=4)), 200)
-    _drain(r)
+    r.drain()
     assert len(pub.sent) == 2 and svc.deferred == 0  # a lone update: published when handled, no timer needed
 
 
@@ -68,7 +51,7 @@ def test_map_updates_that_waited_past_the_lag_budget_are_applied_not_shed():
     for k, part in enumerate(np.array_split(ground, 4)):
         r.inbox.push("map_update", encode(update(part, 0.0, seq=k)), 100 + k)
     time.sleep(0.05)  # every update has now waited 50 times the budget
-    _drain(r)
+    r.drain()
     c = svc.counters.per_input["map_update"]
     assert c.shed == 0 and svc.resyncs == 0 and svc.resync_failed == 0
     assert len(pub.sent) == 1 and svc.builds == 1 and svc.coalesced == 3
@@ -80,13 +63,13 @@ def test_the_rate_limit_holds_a_grid_back_for_the_timer_and_a_pose_only_change_w
     ground, _, _ = sloped_ground(-4, 4, -4, 4)
     r.inbox.push("odom_pose", encode(_pose(0.0, 0)), 1)
     r.inbox.push("map_update", encode(update(ground, 0.0, seq=0)), 100)
-    _drain(r)
+    r.drain()
     assert len(pub.sent) == 1
     r.inbox.push("map_update", encode(update(ground[:10], 2400.0, seq=1)), 101)
-    _drain(r)
+    r.drain()
     assert len(pub.sent) == 2 and svc.deferred == 0  # 1 ms after the last grid: a burst of two is allowed
     r.inbox.push("map_update", encode(update(ground[10:20], 2400.0, seq=2)), 102)
-    _drain(r)
+    r.drain()
     assert len(pub.sent) == 2 and svc.deferred == 1  # a third at once would exceed 10 Hz: the timer's
     svc.on_tick()
     assert len(pub.sent) == 2
@@ -95,10 +78,10 @@ def test_the_rate_limit_holds_a_grid_back_for_the_timer_and_a_pose_only_change_w
     assert len(pub.sent) == 3 and not svc.map_pending
     time.sleep(0.1)  # the rate limit allows a grid again; now only the pose-only rule can hold one back
     r.inbox.push("map_update", encode(update(ground[20:30], 2400.0, seq=3)), 103)
-    _drain(r)
+    r.drain()
     assert len(pub.sent) == 4
     r.inbox.push("odom_pose", encode(_pose(0.5, 1)), 2)
-    _drain(r)
+    r.drain()
     svc.on_tick()
     assert len(pub.sent) == 4  # a map update came < pose_wait_s ago: it would carry the new pose
     time.sleep(0.12)
@@ -115,11 +98,11 @@ def test_a_grid_is_stamped_with_its_newest_map_data_not_the_newer_pose_it_is_cen
     svc, r, pub = _runner(max_hz=1e6)
     ground, _, _ = sloped_ground(-4, 4, -4, 4)
     r.inbox.push("odom_pose", encode(_pose(0.0, 0)), 10)
-    _drain(r)
+    r.drain()
     r.inbox.push("map_update", encode(update(ground, 0.0, seq=0)), 100)  # stamp_ns 0, origin 100
-    _drain(r)
+    r.drain()
     r.inbox.push("odom_pose", encode(_pose(0.5, 7)), 700)  # stamp_ns 8, newer than the map
-    _drain(r)
+    r.drain()
     svc.last_map_s = -1e18  # no map update is on its way: the pose-only change is built by the timer
     svc.on_tick()
     assert len(pub.sent) == 2
@@ -127,6 +110,6 @@ def test_a_grid_is_stamped_with_its_newest_map_data_not_the_newer_pose_it_is_cen
         assert decode(payload, Grid).stamp_ns == 0 and unpack_origin(att) == 100
     assert decode(pub.sent[1][0], Grid).robot_xy_yaw[0] == 0.5  # centred on the new pose all the same
     r.inbox.push("map_update", encode(update(ground[:10], 2400.0, seq=9)), 900)
-    _drain(r)
+    r.drain()
     g = decode(pub.sent[-1][0], Grid)
     assert g.stamp_ns == 9 and unpack_origin(pub.sent[-1][1]) == 900
