@@ -156,14 +156,8 @@ def safety_scores(recording: Path, outputs: Path, robot: str = "r1", tol_m: floa
 def _grid_figures(g, truth, T, masks, tol_m, binary_dilation, M) -> dict:
     est = g.layers["density_kg_m2"]
     known = g.layers.get("known")
-    _, _, P = M.cell_centres(g, T)
-    tr = truth.resolution_m
-    C = np.floor((P[..., 0] - truth.origin_xy[0]) / tr).astype(np.int64)
-    R = np.floor((P[..., 1] - truth.origin_xy[1]) / tr).astype(np.int64)
-    rows, cols = truth.layers["density_kg_m2"].shape
-    inside = (R >= 0) & (R < rows) & (C >= 0) & (C < cols)
+    _, _, _, Rc, Cc, inside = M.truth_cells(g, truth, T)
     obs = inside & (known > 0.5 if known is not None else True)
-    Rc, Cc = np.where(inside, R, 0), np.where(inside, C, 0)
     pred_near = binary_dilation((est >= M.OBSTACLE_KG_M2) & obs, M._disc(max(1, int(round(tol_m / g.resolution_m)))))
 
     def figures(mask: np.ndarray, solid: bool) -> dict:

@@ -155,6 +155,20 @@ def cell_centres(grid: Grid, T_truth_est: np.ndarray | None) -> tuple[np.ndarray
     return X, Y, np.stack([X, Y, Z], axis=-1) @ T_truth_est[:3, :3].T + T_truth_est[:3, 3]
 
 
+def truth_cells(grid: Grid, truth: Grid, T_truth_est: np.ndarray | None):
+    """``grid``'s cell centres and the ``truth`` cell under each: (X, Y) world metres in the grid's own
+    frame, P (rows, cols, 3) in the truth's frame (:func:`cell_centres`; None without ``T_truth_est``,
+    the centres are then taken as they are), (R, C) the truth row and column of each centre (0 where
+    it lies outside the truth grid) and ``inside`` (rows, cols) bool."""
+    X, Y, P = cell_centres(grid, T_truth_est)
+    tx, ty = (X, Y) if P is None else (P[..., 0], P[..., 1])
+    C = np.floor((tx - truth.origin_xy[0]) / truth.resolution_m).astype(np.int64)
+    R = np.floor((ty - truth.origin_xy[1]) / truth.resolution_m).astype(np.int64)
+    rows, cols = truth.shape
+    inside = (R >= 0) & (R < rows) & (C >= 0) & (C < cols)
+    return X, Y, P, np.where(inside, R, 0), np.where(inside, C, 0), inside
+
+
 def grid_error(grid: Grid, truth: Grid, T_truth_est: np.ndarray | None = None) -> dict:
     """MAE (kg/m²) of ``grid``'s density against ``truth`` on the cells ``grid`` observed, sampled at
     each estimated cell's centre (world metres). ``T_truth_est`` (4×4, :func:`frame_alignment`) maps
@@ -165,12 +179,7 @@ def grid_error(grid: Grid, truth: Grid, T_truth_est: np.ndarray | None = None) -
     true = truth.layers.get("density_kg_m2")
     if est is None or true is None:
         return {"density_mae_kg_m2": None, "reason": "a grid has no density_kg_m2 layer"}
-    X, Y, P = cell_centres(grid, T_truth_est)
-    if T_truth_est is not None:
-        X, Y = P[..., 0], P[..., 1]
-    C = np.floor((X - truth.origin_xy[0]) / truth.resolution_m).astype(np.int64)
-    R = np.floor((Y - truth.origin_xy[1]) / truth.resolution_m).astype(np.int64)
-    inside = (R >= 0) & (R < true.shape[0]) & (C >= 0) & (C < true.shape[1])
+    _, _, _, R, C, inside = truth_cells(grid, truth, T_truth_est)
     known = grid.layers.get("known")
     observed = inside & (known > 0.5 if known is not None else np.ones_like(inside))
     if not observed.any():
@@ -258,13 +267,10 @@ def grid_truth_scores(grid: Grid, truth: Grid, T_truth_est: np.ndarray, robot_xy
     if est is None or "density_kg_m2" not in truth.layers:
         return {"reason": "a grid has no density_kg_m2 layer"}
     res = grid.resolution_m
-    X, Y, P = cell_centres(grid, T_truth_est)
+    X, Y, P, R, C, inside = truth_cells(grid, truth, T_truth_est)
     gz = grid.layers.get("ground_z")
     tr = truth.resolution_m
-    C = np.floor((P[..., 0] - truth.origin_xy[0]) / tr).astype(np.int64)
-    R = np.floor((P[..., 1] - truth.origin_xy[1]) / tr).astype(np.int64)
     t_dens = truth.layers["density_kg_m2"]
-    inside = (R >= 0) & (R < t_dens.shape[0]) & (C >= 0) & (C < t_dens.shape[1])
     known = grid.layers.get("known")
     near = (X - robot_xy_est[0]) ** 2 + (Y - robot_xy_est[1]) ** 2 <= radius_m ** 2
     obs = inside & near & (known > 0.5 if known is not None else True)
