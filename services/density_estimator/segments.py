@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 
@@ -34,21 +35,21 @@ def footprint_points(length_m: float, width_m: float, step_m: float = 0.1) -> np
 def _neighbour_classes(cls: np.ndarray, evidence: np.ndarray, r: np.ndarray, q: np.ndarray, n_classes: int,
                        k: int) -> np.ndarray:
     """(len(r), C) counts of the cells with ``evidence`` of each class within ``k`` cells (a square of side
-    2k+1) of cells (r, q): box sums of the class indicators over the samples' bounding box only."""
+    2k+1) of cells (r, q): box sums (OpenCV, unnormalised, zero outside the grid) of the class indicators
+    over the samples' bounding box only."""
     H, W = cls.shape
     r0, r1 = max(int(r.min()) - k, 0), min(int(r.max()) + k + 1, H)
     c0, c1 = max(int(q.min()) - k, 0), min(int(q.max()) + k + 1, W)
     sub = np.where(evidence[r0:r1, c0:c1], cls[r0:r1, c0:c1], -1).astype(np.int64)
-    h, w = sub.shape
-    ok = (sub >= 0) & (sub < n_classes)
-    onehot = np.zeros((n_classes, h, w), np.int32)
-    onehot[sub[ok], *np.nonzero(ok)] = 1
-    S = np.zeros((n_classes, h + 1, w + 1), np.int32)
-    S[:, 1:, 1:] = onehot.cumsum(1).cumsum(2)
     rr, qq = r - r0, q - c0
-    a0, a1 = np.clip(rr - k, 0, h), np.clip(rr + k + 1, 0, h)
-    b0, b1 = np.clip(qq - k, 0, w), np.clip(qq + k + 1, 0, w)
-    return (S[:, a1, b1] - S[:, a0, b1] - S[:, a1, b0] + S[:, a0, b0]).T
+    out = np.zeros((len(r), n_classes), np.int64)
+    for c in range(n_classes):
+        hit = sub == c
+        if hit.any():  # counts up to (2k+1)², exact in float32
+            box = cv2.boxFilter(hit.astype(np.float32), -1, (2 * k + 1, 2 * k + 1), normalize=False,
+                                borderType=cv2.BORDER_CONSTANT)
+            out[:, c] = np.rint(box[rr, qq]).astype(np.int64)
+    return out
 
 
 def footprint_areas(cls: np.ndarray, density: np.ndarray, known: np.ndarray, origin_xy, resolution_m: float,
