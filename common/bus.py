@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 
 import zenoh
 
@@ -46,8 +47,6 @@ def open_session(settings: ZenohSettings, extra: dict[str, str] | None = None) -
 
 def wait_connected(session: zenoh.Session, timeout: float = 3.0) -> bool:
     """Wait until the session has a router or peer (True), or ``timeout`` seconds pass (False)."""
-    import time
-
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if list(session.info.routers_zid()) or list(session.info.peers_zid()):
@@ -56,7 +55,8 @@ def wait_connected(session: zenoh.Session, timeout: float = 3.0) -> bool:
     return False
 
 
-def barrier(session: zenoh.Session, key_expr: str = ALL_STATUS, timeout_s: float = 2.0) -> int:
+def barrier(session: zenoh.Session, key_expr: str = ALL_STATUS, timeout_s: float = 2.0,
+            linger_s: float = 0.3) -> int:
     """Block until everything this session has put so far has left it: a query sent after the puts
     on the same links and priority lane (Zenoh keeps order per link and lane) is answered by every
     queryable matching ``key_expr`` (the services' status queryables by default) only after they
@@ -66,7 +66,12 @@ def barrier(session: zenoh.Session, key_expr: str = ALL_STATUS, timeout_s: float
     Why: a process that puts and closes its session at once can lose its last frames. Measured
     here: ``tta replay`` of a 1 s park recording over TLS through a router lost the last 1.3 MB
     scan in about 1 run of 7 (the close resets the connection while the router still has the
-    scan's bytes unread)."""
+    scan's bytes unread).
+
+    When nobody serves ``key_expr`` the query is finished in this session at once (measured: 1 ms,
+    whether peer or client, with a router in between), which proves nothing about the puts; then
+    the barrier lingers ``linger_s`` so the transmit queues empty before the caller closes (a
+    `tta replay` to a subscriber with no status queryable lost its last frames that way)."""
     n = 0
     try:
         for r in session.get(key_expr, target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
@@ -75,6 +80,8 @@ def barrier(session: zenoh.Session, key_expr: str = ALL_STATUS, timeout_s: float
             n += r.ok is not None
     except Exception as e:  # session closing or closed: nothing left to wait for
         log.debug("barrier_failed key=%s error=%r", key_expr, e)
+    if n == 0 and linger_s > 0:
+        time.sleep(linger_s)
     return n
 
 

@@ -47,7 +47,8 @@ def main(args: argparse.Namespace) -> int:
     session = open_session(cfg.zenoh)
     try:
         rec = Recorder(session, args.out, keys, depth=args.depth, max_messages=args.messages,
-                       compression=args.compression, overflow=args.overflow)
+                       compression=args.compression, overflow=args.overflow,
+                       status_key=Keys(cfg.robot).status("record"))
         rec.start()
         deadline = time.monotonic() + args.seconds if args.seconds else None
         while not stop.is_set() and not rec.done.is_set():

@@ -10,6 +10,7 @@ key, and skipped. :meth:`Recorder.stop` drains the queue and finishes a valid, i
 from __future__ import annotations
 
 import collections
+import json
 import logging
 import os
 import threading
@@ -60,12 +61,16 @@ class Recorder:
     ``overflow``: ``"drop"`` (count and drop when full) or ``"block"`` (hold the Zenoh callback until
     there is room: back-pressure reaches publishers that use ``CongestionControl.BLOCK``, e.g.
     ``tta replay --rate max``; DROP publishers then lose samples in the transport instead).
+    ``status_key``: answer queries there with the counters as JSON (``tta record`` uses
+    ``tta/<robot>/status/record``): a query is answered only after the samples sent before it on
+    the same link, so a replay's closing barrier (:func:`common.bus.barrier`) waits for the
+    recorder too instead of closing its session on frames still in its transmit queue.
     """
 
     def __init__(self, session: zenoh.Session, path: str | os.PathLike, keys: Iterable[str] = ("tta/r1/**",),
                  depth: int = 1024, max_queue_bytes: int = 512 << 20, max_messages: int | None = None,
                  compression: str = "zstd", chunk_size: int = 1 << 20, metadata: dict[str, str] | None = None,
-                 overflow: str = "drop"):
+                 overflow: str = "drop", status_key: str | None = None):
         if overflow not in ("drop", "block"):
             raise ValueError(f"overflow {overflow!r}: expected 'drop' or 'block'")
         self.overflow = overflow
@@ -83,6 +88,7 @@ class Recorder:
         self._cond = threading.Condition()
         self._stopping = False
         self._subs: list = []
+        self.status_key = status_key
         self._thread = threading.Thread(target=self._drain, name="recorder-writer", daemon=True)
         self._t0 = 0.0
 
@@ -91,6 +97,9 @@ class Recorder:
         self._thread.start()
         for k in self.keys:
             self._subs.append(self.session.declare_subscriber(k, zenoh.handlers.Callback(self._on_sample, indirect=False)))
+        if self.status_key is not None:
+            self._subs.append(self.session.declare_queryable(
+                self.status_key, zenoh.handlers.Callback(self._on_query, indirect=False)))
         log.info("recording path=%s keys=%s depth=%d", self.stats.path, ",".join(self.keys), self.depth)
         return self
 
@@ -117,6 +126,16 @@ class Recorder:
                 self._cond.notify_all()
         except Exception as e:  # never raise into Zenoh
             log.error("callback_failed error=%r", e)
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        try:
+            with self._cond:
+                body = {"service": "record", "path": self.stats.path, "written": self.stats.total,
+                        "received": self.stats.received, "dropped": self.stats.dropped,
+                        "rejected": self.stats.rejected, "queued": len(self._q)}
+            query.reply(self.status_key, json.dumps(body))
+        except Exception as e:  # never raise into Zenoh
+            log.error("status_reply_failed error=%r", e)
 
     def _full(self, nbytes: int) -> bool:
         return len(self._q) >= self.depth or (bool(self._q) and self._q_bytes + nbytes > self.max_queue_bytes)

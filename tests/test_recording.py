@@ -3,12 +3,13 @@ player/recorder on a real session. Data is made by the tests."""
 from __future__ import annotations
 
 import signal
+import subprocess
 import time
 
 import numpy as np
 import pytest
 import zenoh
-from conftest import Proc, wait_for
+from conftest import Proc, status_of, wait_for
 
 from common.codec import decode, encode
 from common.frames import LidarScan, Pose
@@ -137,9 +138,15 @@ def test_replay_of_a_truncated_file_replays_the_readable_part_and_says_where_it_
         list(read_recording(cut))
     rec = spawn("record", str(got), "--messages", str(len(readable)))
     assert rec.wait_log("recording path="), rec.log()
-    rep = spawn("replay", str(cut), "--rate", "max", "--wait", "15", "--no-progress")
+    # the replay as a Zenoh client, which sends all 35 frames and closes within ~40 ms: every frame
+    # must have left before the close (the closing barrier, answered by the recorder's status);
+    # before the recorder answered, the barrier returned at once and the recorder waited forever
+    rep = spawn("replay", str(cut), "--rate", "max", "--wait", "15", "--no-progress", "--mode", "client")
     rep.p.wait(60)
-    rec.p.wait(30)
+    try:
+        rec.p.wait(30)
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"recorder still waiting\n--- recorder\n{rec.log()}\n--- replay\n{rep.log()}")
     assert rep.p.returncode == 1, rep.log()
     assert f"stopped at byte {reader.report.stopped_at_byte} of {len(data) * 2 // 3}" in rep.log(), rep.log()
     assert f"frames={len(readable)}" in rep.log()
@@ -171,6 +178,8 @@ def test_a_killed_recorder_leaves_a_file_whose_finished_chunks_replay(spawn, ses
     for data in sent:
         pub.put(data)
     assert wait_for(lambda: out.stat().st_size > 2_500_000, 20), out.stat().st_size
+    st = status_of(session, "record")  # what a replay's closing barrier waits for
+    assert st is not None and st["received"] == len(sent) and st["dropped"] == 0, st
     rec.stop(signal.SIGKILL)
     reader = RecordingReader(out)
     got = [m.data for m in reader]
