@@ -58,6 +58,11 @@ PAPER_CLASSES: tuple[ClassSpec, ...] = (
 )
 CLASS_NAMES: tuple[str, ...] = tuple(c.name for c in PAPER_CLASSES)
 
+#: a grid cell at or above this density (kg/m²) is an obstacle: what the path scorer's veto refuses
+#: to drive into and what the benchmarks count as one (well above any vegetation class, well below
+#: the ¬Plants density)
+OBSTACLE_KG_M2 = 1000.0
+
 
 class LaunchSettings(BaseModel):
     """What ``tta up`` starts and how it supervises (deploy/launcher.py): the ``[launch]`` table."""

@@ -332,7 +332,8 @@ class PathCandidates(Frame):
 
 
 class PathScores(Frame):
-    """Velocity ratio alpha = exp(−(1/m_R) Σ d_m a_c) per candidate (docs/design.md §1.7) and the choice."""
+    """Velocity ratio alpha = exp(−(1/m_R) Σ d_m a_c) per candidate (docs/design.md §1.7) and the
+    choice: the largest alpha among the candidates the obstacle veto does not block (−1: none)."""
 
     schema_id: ClassVar[str] = "tta.PathScores/1"
     alpha: array("float64", ("K",), finite=True)
@@ -340,6 +341,10 @@ class PathScores(Frame):
     length_m: array("float64", ("K",), finite=True)
     chosen: int = Field(ge=-1)
     paths: array("float64", ("K", "P", None), finite=True, last_dims=(2, 3)) | None = None
+    #: per candidate, the cells at or above the scorer's ``veto_kg_m2`` its footprint sweeps beyond
+    #: those under the robot (None: the veto is off); > 0 is *blocked*: never ``chosen``, whatever
+    #: its alpha (−1 when every candidate is blocked: no safe path)
+    obstacle_cells: array("int32", ("K",)) | None = None
     candidates_seq: int = -1
     grid_seq: int = -1
     #: True when the grid these scores were computed on was older than the scorer's ``stale_after_ms``

@@ -132,14 +132,17 @@ def safety_scores(recording: Path, outputs: Path, robot: str = "r1", tol_m: floa
             return None
         P = _paths_in_truth(s, T)
         ref = score_paths(np.ascontiguousarray(P), None, truth.layers["density_kg_m2"].astype(np.float32),
-                          truth.origin_xy, truth.resolution_m, rp)  # the same candidates on the truth grid
+                          truth.origin_xy, truth.resolution_m, rp,  # the same candidates on the truth grid
+                          veto_kg_m2=M.OBSTACLE_KG_M2)
         hits = [{n: _footprint_hits(P[i], xy, rp.length_m, rp.width_m) for n, xy in solid_xy.items()} for i in range(len(P))]
         crosses = [[n for n, c in h.items() if c] for h in hits]
         return {"alphas": [round(float(a), 4) for a in s.alpha], "chosen": int(s.chosen), "crosses": crosses,
                 "chosen_crosses": crosses[s.chosen] if s.chosen >= 0 else [],
                 "crossed_truth_cells": [{n: c for n, c in h.items() if c} for h in hits],
                 "clear_candidates": [i for i, c in enumerate(crosses) if not c],
-                "truth_alphas": [round(float(a), 4) for a in ref.alpha], "truth_chosen": int(ref.chosen)}
+                "blocked": [] if s.obstacle_cells is None else [int(i) for i in np.flatnonzero(s.obstacle_cells > 0)],
+                "truth_alphas": [round(float(a), 4) for a in ref.alpha], "truth_chosen": int(ref.chosen),
+                "truth_blocked": [int(i) for i in np.flatnonzero(ref.obstacle_cells > 0)]}
 
     judged = [j for j in (judge(s) for s in scores) if j is not None]
     if judged:

@@ -18,7 +18,7 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
-from common.config import PAPER_CLASSES
+from common.config import OBSTACLE_KG_M2, PAPER_CLASSES
 from common.frames import DensityCloud, Grid, LidarScan, PathScores, PointLabels, Pose
 from common.geometry import inv_T, transform_points
 from common.metrics import scores_from_counts, trajectory_metrics
@@ -204,10 +204,6 @@ def path_summary(scores: PathScores | None) -> dict:
     return {"alphas": [round(float(a), 4) for a in scores.alpha], "chosen": int(scores.chosen),
             "chosen_alpha": round(float(scores.alpha[scores.chosen]), 4) if scores.chosen >= 0 else None,
             "swept_mass_kg": [round(float(m), 2) for m in scores.swept_mass_kg], "grid_seq": scores.grid_seq}
-
-
-#: the grid's obstacle threshold (kg/m²): a cell at or above it is called an obstacle
-OBSTACLE_KG_M2 = 1000.0
 
 
 def pose_alignment_at(estimated: Sequence[Pose], truth: Sequence[Pose], stamp_ns: int) -> np.ndarray | None:

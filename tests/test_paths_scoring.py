@@ -158,3 +158,45 @@ def test_any_robot_by_its_profile_alone_equals_reference(width, length, res):
     heavy = score_paths(paths, None, density, origin, res, RobotProfile(mass_kg=5000.0, width_m=width, length_m=length))
     light = score_paths(paths, None, density, origin, res, RobotProfile(mass_kg=30.0, width_m=width, length_m=length))
     assert np.all(heavy.alpha >= light.alpha)  # the same swept mass slows a heavier robot less (Eq. 7)
+
+
+def _post_in_grass():
+    """Grass (20 kg/m²) with a 2-cell post on the straight arc 2 m ahead, the rest of the fan through
+    taller, heavier vegetation (150 kg/m²) beside it: Eq. 7 alone prefers the straight arc."""
+    density = np.full((80, 80), 150.0, np.float32)
+    origin = np.array([-1.0, -4.0])
+    density[36:44, :] = 20.0   # the straight corridor, 0.8 m wide
+    density[40, 30:32] = 2400.0  # the post: x 2.0–2.2 m, y 0.0–0.1 m
+    fan = paper_fan(0.0, 0.0, 0.0, length_m=4.0, n_poses=30, max_curvature=0.3)
+    return density, origin, fan
+
+
+def test_the_veto_never_chooses_a_path_through_an_obstacle_whatever_its_alpha():
+    density, origin, fan = _post_in_grass()
+    plain = score_paths(fan, None, density, origin, RES, RobotProfile())
+    assert plain.chosen == 3 and plain.obstacle_cells is None  # 48 kg of post is cheap in Eq. 7
+    sc = score_paths(fan, None, density, origin, RES, RobotProfile(), veto_kg_m2=1000.0)
+    np.testing.assert_array_equal(sc.alpha, plain.alpha)  # alpha stays Eq. 7's
+    assert sc.obstacle_cells[3] == 2 and (sc.obstacle_cells > 0).sum() >= 1
+    assert sc.chosen != 3 and sc.obstacle_cells[sc.chosen] == 0
+    free = np.flatnonzero(sc.obstacle_cells == 0)
+    assert sc.chosen == free[np.argmax(sc.alpha[free])]
+    # off again above the post's density
+    assert score_paths(fan, None, density, origin, RES, RobotProfile(), veto_kg_m2=2500.0).chosen == 3
+
+
+def test_the_veto_ignores_the_cells_under_the_robot_and_says_when_nothing_is_free():
+    density, origin, fan = _post_in_grass()
+    density[40, 10] = 2400.0  # under the robot where it stands (x 0.0–0.1 m)
+    sc = score_paths(fan, None, density, origin, RES, RobotProfile(), veto_kg_m2=1000.0)
+    assert sc.obstacle_cells[0] == 0 and sc.obstacle_cells[3] == 2  # only the post ahead counts
+    density[:, 35:37] = 2400.0  # a wall across every arc, 2.5 m ahead
+    sc = score_paths(fan, None, density, origin, RES, RobotProfile(), veto_kg_m2=1000.0)
+    assert (sc.obstacle_cells > 0).all() and sc.chosen == -1
+
+
+def test_choose_skips_blocked_candidates():
+    alpha, length = np.array([0.9, 0.8, 0.8, 0.1]), np.array([2.0, 3.0, 2.0, 1.0])
+    assert choose(alpha, length) == 0
+    assert choose(alpha, length, blocked=np.array([True, False, False, False])) == 2  # tie: the shorter
+    assert choose(alpha, length, blocked=np.ones(4, bool)) == -1

@@ -43,6 +43,8 @@ def test_path_scorer_scores_builtin_and_posted_candidates_and_answers_queries(sp
     fan = got[0]
     assert fan.alpha.shape == (7,) and fan.candidates_seq == -1 and fan.grid_seq == 0 and fan.paths.shape == (7, 56, 3)
     assert 0 <= fan.chosen < 7 and fan.alpha[fan.chosen] == fan.alpha.max()
+    # the obstacle veto (default on): the arcs into the block are blocked, the chosen one is not
+    assert fan.obstacle_cells is not None and fan.obstacle_cells[fan.chosen] == 0 and (fan.obstacle_cells > 0).any()
     # the fan starts at base_link: 0.3 m behind the LiDAR (grid.robot_xy_yaw (0, 0, 0)), default profile
     np.testing.assert_allclose(fan.paths[:, 0, :2], np.tile([-0.3, 0.0], (7, 1)), atol=1e-9)
 
@@ -54,6 +56,7 @@ def test_path_scorer_scores_builtin_and_posted_candidates_and_answers_queries(sp
     np.testing.assert_allclose(posted.alpha, want.alpha, atol=1e-12)
     np.testing.assert_allclose(posted.swept_mass_kg, want.swept_mass_kg)
     assert posted.chosen == want.chosen == 2 and posted.alpha[1] < 0.5  # the left path hits the block
+    assert posted.obstacle_cells[1] > 0 and posted.obstacle_cells[2] == 0
     np.testing.assert_array_equal(posted.paths, cand.paths)
 
     # a new grid re-scores the recent posted candidates

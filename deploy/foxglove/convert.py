@@ -202,7 +202,7 @@ def paths_to_scene(scores: PathScores, candidates: PathCandidates | None = None,
     """Candidate paths as a ``foxglove.SceneUpdate`` in ``world``: one entity ``path/<k>`` per path,
     a line strip at height ``z`` (m) coloured by its alpha (:func:`alpha_colour`) with its alpha as
     text at its end; the chosen one (``scores.chosen``) three times as thick with a cyan outline and
-    its text marked ``chosen``. The paths come from ``scores.paths`` or else ``candidates``; all earlier
+    its text marked ``chosen``; a path the obstacle veto blocked says so in its text. The paths come from ``scores.paths`` or else ``candidates``; all earlier
     entities are deleted first (the number of paths may change)."""
     paths = scores.paths if scores.paths is not None else (candidates.paths if candidates is not None else None)
     ts = timestamp(scores.stamp_ns)
@@ -217,6 +217,8 @@ def paths_to_scene(scores: PathScores, candidates: PathCandidates | None = None,
             pts = [Point3(x=float(x), y=float(y), z=float(z)) for x, y in xy]
             alpha = float(scores.alpha[k])
             chosen = k == scores.chosen
+            n_obst = int(scores.obstacle_cells[k]) if scores.obstacle_cells is not None else 0
+            blocked = f" blocked ({n_obst} obstacle cells)" if n_obst > 0 else ""
             lines = []
             if chosen:  # outline under the coloured line
                 lines.append(LinePrimitive(type=LinePrimitiveLineType.LineStrip, thickness=thickness_m * 5,
@@ -228,6 +230,6 @@ def paths_to_scene(scores: PathScores, candidates: PathCandidates | None = None,
                                            orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)),
                                  billboard=True, font_size=14.0 if chosen else 11.0, scale_invariant=True,
                                  color=CHOSEN_COLOUR if chosen else Color(r=1.0, g=1.0, b=1.0, a=1.0),
-                                 text=f"{'chosen ' if chosen else ''}alpha={alpha:.2f}")
+                                 text=f"{'chosen ' if chosen else ''}alpha={alpha:.2f}{blocked}")
             entities.append(SceneEntity(timestamp=ts, frame_id=WORLD, id=f"path/{k}", lines=lines, texts=[text]))
     return SceneUpdate(deletions=[SceneEntityDeletion(timestamp=ts, type=SceneEntityDeletionType.All)], entities=entities)

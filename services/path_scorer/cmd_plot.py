@@ -105,16 +105,18 @@ def _live(cfg, grid_topic: str, want_scores: bool, timeout: float):
 
 def fan_scores(grid, profile):
     """PathScores of the built-in seven-arc fan from the grid's robot pose (for grids without scores)."""
+    from common.config import OBSTACLE_KG_M2
     from common.frames import PathScores
     from services.path_scorer.candidates import paper_fan
     from services.path_scorer.scoring import score_paths
 
     x, y, yaw = grid.robot_xy_yaw
     paths = paper_fan(x, y, yaw)
-    sc = score_paths(paths, None, grid.layers["density_kg_m2"], grid.origin_xy, grid.resolution_m, profile)
+    sc = score_paths(paths, None, grid.layers["density_kg_m2"], grid.origin_xy, grid.resolution_m, profile,
+                     veto_kg_m2=OBSTACLE_KG_M2)  # as the service scores them by default
     return PathScores(robot=grid.robot, seq=0, stamp_ns=grid.stamp_ns, frame_id="world", alpha=sc.alpha,
                       swept_mass_kg=sc.swept_mass_kg, length_m=sc.length_m, chosen=sc.chosen, paths=paths,
-                      grid_seq=grid.seq)
+                      obstacle_cells=sc.obstacle_cells.astype("int32"), grid_seq=grid.seq)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -140,6 +142,8 @@ def main(args: argparse.Namespace) -> int:
             return 1
         scores = fan_scores(grid, cfg.robot_profile)
     plot_scores(grid, scores, args.out, [c.name for c in cfg.classes])
-    print(f"wrote {args.out}: {len(scores.alpha)} candidates, chosen #{scores.chosen} alpha "
-          f"{scores.alpha[scores.chosen]:.3f}" if scores.chosen >= 0 else f"wrote {args.out}")
+    choice = (f"chosen #{scores.chosen} alpha {scores.alpha[scores.chosen]:.3f}" if scores.chosen >= 0
+              else "none chosen (every candidate blocked by an obstacle)" if scores.obstacle_cells is not None
+              else "none chosen")
+    print(f"wrote {args.out}: {len(scores.alpha)} candidates, {choice}")
     return 0

@@ -20,6 +20,10 @@ The robot profile (mass, footprint) is the candidates' ``robot_profile``; built-
 config's ``robot_profile``. Cells outside the grid count as ``unknown_kg_m2`` (default: the mass).
 Candidates that cannot be scored (empty, < 2 poses, zero length without yaw) are rejected and
 counted (``rejected``), with one WARNING line.
+
+The obstacle veto (``veto_kg_m2``, default :data:`common.config.OBSTACLE_KG_M2`; scoring.py): a
+candidate sweeping an obstacle cell is never chosen (``PathScores.obstacle_cells``); status counts
+the candidates ``blocked`` and the scores with every candidate blocked (``none_chosen``).
 """
 from __future__ import annotations
 
@@ -35,7 +39,7 @@ from common.frames import Grid, PathCandidates, PathScores, RobotProfile
 from common.service import Input, Output, QueryError, Service
 from services.path_scorer.candidates import lattice, paper_fan
 from services.path_scorer.options import Options
-from services.path_scorer.scoring import Scores, score_paths
+from services.path_scorer.scoring import Scores, obstacle_prefix, score_paths
 from services.path_scorer.swept import prefix_sums
 
 
@@ -57,10 +61,14 @@ class PathScorer(Service):
         self.builtin_poses = o.builtin_poses
         self.lattice_n = o.lattice_n
         self.stale_after_ms = o.stale_after_ms
+        self.veto_kg_m2 = o.veto_kg_m2
         self.grid: Grid | None = None
         self.grid_origin_ns = 0  # wall clock when the grid's newest sensor data entered the pipeline
         self.stale_out = 0
         self.prefix: np.ndarray | None = None
+        self.veto_prefix: np.ndarray | None = None
+        self.blocked_out = 0     # candidates blocked by the veto, over every score
+        self.none_chosen = 0     # scores where every candidate was blocked (chosen −1)
         self.candidates: PathCandidates | None = None
         self.candidates_t = 0.0
         self.seq = 0
@@ -77,11 +85,17 @@ class PathScorer(Service):
         unknown = self._unknown(profile)
         if self.prefix is None:
             self.prefix = prefix_sums(g.layers["density_kg_m2"], unknown)
+        if self.veto_kg_m2 is not None and self.veto_prefix is None:
+            self.veto_prefix = obstacle_prefix(g.layers["density_kg_m2"], self.veto_kg_m2)
         t0 = time.perf_counter()
         sc = score_paths(paths, n_poses, g.layers["density_kg_m2"], g.origin_xy, g.resolution_m, profile,
-                         unknown_kg_m2=unknown, prefix=self.prefix)
+                         unknown_kg_m2=unknown, prefix=self.prefix, veto_kg_m2=self.veto_kg_m2,
+                         veto_prefix=self.veto_prefix)
         self.score_ms_last = (time.perf_counter() - t0) * 1e3
         self.scored += 1
+        if sc.obstacle_cells is not None:
+            self.blocked_out += int((sc.obstacle_cells > 0).sum())
+            self.none_chosen += sc.chosen < 0
         return sc
 
     def _grid_age_ms(self) -> float:
@@ -93,6 +107,7 @@ class PathScorer(Service):
         self.stale_out += stale
         f = PathScores(stale=stale, grid_age_ms=round(age, 3), robot=self.cfg.robot, seq=self.seq, stamp_ns=stamp_ns, frame_id="world", alpha=sc.alpha,
                        swept_mass_kg=sc.swept_mass_kg, length_m=sc.length_m, chosen=sc.chosen,
+                       obstacle_cells=None if sc.obstacle_cells is None else sc.obstacle_cells.astype(np.int32),
                        paths=np.ascontiguousarray(paths, np.float64), candidates_seq=cand_seq,
                        grid_seq=self.grid.seq if self.grid is not None else -1)
         self.seq += 1
@@ -122,7 +137,7 @@ class PathScorer(Service):
             self.grid = frame
             # the origin the runtime carries (the scan's entry wall clock); none (a foreign put): now
             self.grid_origin_ns = self._origin_ns or time.time_ns()
-            self.prefix = None
+            self.prefix = self.veto_prefix = None
             fresh = self.candidates is not None and time.monotonic() - self.candidates_t < self.candidates_timeout_s
             if fresh:
                 self.publish("paths_scores", self._score_candidates(self.candidates))
@@ -180,7 +195,8 @@ class PathScorer(Service):
 
     def status_extra(self) -> dict:
         return {"scored": self.scored, "builtin_used": self.builtin_used, "score_ms_last": round(self.score_ms_last, 3),
-                "stale": self.stale_out, "grid_age_ms": round(self._grid_age_ms(), 1),
+                "stale": self.stale_out, "blocked": self.blocked_out, "none_chosen": self.none_chosen,
+                "grid_age_ms": round(self._grid_age_ms(), 1),
                 "grid_seq": self.grid.seq if self.grid is not None else -1}
 
 

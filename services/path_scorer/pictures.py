@@ -4,7 +4,8 @@
   (semantic classes coloured, density in grey, known, ground height, max height);
 - ``plot_scores(grid, scores, out_png, class_names=None, title=None)``: left the semantic grid,
   right the density (cost) grid in grey, both with the candidate paths coloured by alpha (red 0 …
-  green 1), alpha written at each path's end, the chosen path drawn thick and outlined.
+  green 1), alpha written at each path's end, the chosen path drawn thick and outlined, paths the obstacle
+  veto blocked dotted and marked ``blocked``.
 
 ``class_names`` name the ``class`` layer's ids (default: the paper's seven classes, the config
 order). Both write a PNG (matplotlib, Agg backend) and return the path.
@@ -92,11 +93,13 @@ def _paths(ax, scores: PathScores, label: bool) -> None:
     for k in order:
         p = scores.paths[k]
         chosen = k == scores.chosen
+        blocked = scores.obstacle_cells is not None and scores.obstacle_cells[k] > 0
         if chosen:
             ax.plot(p[:, 0], p[:, 1], color="k", lw=5.0, solid_capstyle="round", zorder=3)
-        ax.plot(p[:, 0], p[:, 1], color=cmap(float(scores.alpha[k])), lw=3.0 if chosen else 1.6, zorder=4 if chosen else 2)
+        ax.plot(p[:, 0], p[:, 1], color=cmap(float(scores.alpha[k])), lw=3.0 if chosen else 1.6, zorder=4 if chosen else 2,
+                ls=":" if blocked else "-")
         if label and len(scores.alpha) <= 40:
-            ax.text(p[-1, 0], p[-1, 1], f" {scores.alpha[k]:.2f}", fontsize=8, zorder=5,
+            ax.text(p[-1, 0], p[-1, 1], f" {scores.alpha[k]:.2f}{' blocked' if blocked else ''}", fontsize=8, zorder=5,
                     fontweight="bold" if chosen else "normal",
                     bbox={"boxstyle": "round,pad=0.1", "fc": "white", "alpha": 0.7, "lw": 0})
 

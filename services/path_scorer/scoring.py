@@ -3,6 +3,14 @@
 ``alpha = exp(−(1/m_R) Σ_{c∈P} d_m(c) a_c)`` with P the cells the footprint sweeps (each once,
 ``swept.py``), ``a_c`` the cell area (m²), ``d_m`` kg/m², ``m_R`` the robot mass (kg). The largest
 alpha is chosen; ties (within 1e-12) go to the shorter path (see :func:`choose`).
+
+The veto (not in the paper): Eq. 7 prices a collision by the mass swept, so a thin solid thing costs
+little (a post of two 0.1 m cells at 2400 kg/m² is 48 kg, α × 0.83 for a 250 kg robot) and a path
+through it can score above one through a few metres of grass. A candidate whose footprint sweeps a
+cell at or above ``veto_kg_m2`` (:data:`common.config.OBSTACLE_KG_M2`) beyond the cells the robot
+covers where it stands is *blocked*: never chosen, whatever its α (which is still Eq. 7's). When
+every candidate is blocked none is chosen (``chosen`` −1: stop). The cells under the robot's start
+pose do not count: it is already there, and a false obstacle under it must not block every path.
 """
 from __future__ import annotations
 
@@ -11,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.frames import RobotProfile
-from services.path_scorer.swept import prefix_sums, swept_density_sums
+from services.path_scorer.swept import prefix_sums, segment_headings, swept_density_sums
 
 
 def velocity_ratio(swept_mass_kg: np.ndarray, robot_mass_kg: float) -> np.ndarray:
@@ -61,27 +69,60 @@ class Scores:
     swept_mass_kg: np.ndarray  # (K,) Σ d_m a_c
     length_m: np.ndarray       # (K,)
     swept_cells: np.ndarray    # (K,) cells swept (each once)
-    chosen: int                # index of the largest alpha (ties: shorter)
+    chosen: int                # index of the largest alpha among the unblocked (ties: shorter); −1: none
+    obstacle_cells: np.ndarray | None = None  # (K,) obstacle cells swept beyond the start (veto on); > 0: blocked
 
 
-def choose(alpha: np.ndarray, length_m: np.ndarray, length_tol_m: float = 1e-3) -> int:
-    """Index of the largest alpha; among alphas within 1e-12 of it, the shortest path (lengths within
-    ``length_tol_m`` are equal: the chords of equally long arcs differ by less), then the lowest index."""
-    if alpha.size == 0:
+def choose(alpha: np.ndarray, length_m: np.ndarray, length_tol_m: float = 1e-3,
+           blocked: np.ndarray | None = None) -> int:
+    """Index of the largest alpha among the candidates not ``blocked``; among alphas within 1e-12 of
+    it, the shortest path (lengths within ``length_tol_m`` are equal: the chords of equally long arcs
+    differ by less), then the lowest index. −1 when there is none (no candidate, or all blocked)."""
+    ok = np.ones(alpha.shape, bool) if blocked is None else ~np.asarray(blocked, bool)
+    if not ok.any():
         return -1
-    tied = np.flatnonzero(alpha >= alpha.max() - 1e-12)
+    a = np.where(ok, alpha, -np.inf)
+    tied = np.flatnonzero(ok & (a >= a.max() - 1e-12))
     lengths = length_m[tied]
     return int(tied[np.flatnonzero(lengths <= lengths.min() + length_tol_m)[0]])
 
 
+def obstacle_prefix(density_kg_m2: np.ndarray, veto_kg_m2: float) -> np.ndarray:
+    """:func:`prefix_sums` of the obstacle indicator (density ≥ ``veto_kg_m2``; non-finite cells and
+    cells outside the grid are unknown, not obstacles): swept sums of it count obstacle cells."""
+    d = np.asarray(density_kg_m2)
+    return prefix_sums((np.isfinite(d) & (d >= veto_kg_m2)).astype(np.float32), 0.0)
+
+
+def start_poses(paths: np.ndarray, n_poses: np.ndarray) -> np.ndarray:
+    """(K, 2, 3): each path's first pose twice, with the heading of its first segment (a zero-length
+    path whose swept region is the footprint where the robot stands)."""
+    th = segment_headings(np.asarray(paths, np.float64), n_poses)[:, :1]
+    first = np.concatenate([np.asarray(paths, np.float64)[:, :1, :2], th[:, :, None]], axis=2)
+    return np.repeat(first, 2, axis=1)
+
+
+def obstacle_cells(paths: np.ndarray, n_poses: np.ndarray, origin_xy: np.ndarray, resolution_m: float,
+                   veto_prefix: np.ndarray, profile: RobotProfile) -> np.ndarray:
+    """(K,) obstacle cells each path's footprint sweeps beyond those under its start pose."""
+    o = np.asarray(origin_xy, np.float64)
+    swept, _ = swept_density_sums(paths, n_poses, o, resolution_m, veto_prefix, profile.width_m, profile.length_m, 0.0)
+    start = start_poses(paths, n_poses)
+    here, _ = swept_density_sums(start, None, o, resolution_m, veto_prefix, profile.width_m, profile.length_m, 0.0)
+    return np.rint(swept - here).astype(np.int64)
+
+
 def score_paths(paths: np.ndarray, n_poses: np.ndarray | None, density_kg_m2: np.ndarray, origin_xy: np.ndarray,
                 resolution_m: float, profile: RobotProfile, unknown_kg_m2: float | None = None,
-                prefix: np.ndarray | None = None, threads: int = 1) -> Scores:
+                prefix: np.ndarray | None = None, threads: int = 1, veto_kg_m2: float | None = None,
+                veto_prefix: np.ndarray | None = None) -> Scores:
     """Score K candidate paths (world metres) on a density grid (row = y, col = x; Grid geometry).
 
     ``unknown_kg_m2`` (default: the robot mass read as kg/m²) is used outside the grid and for
     non-finite cells. ``prefix`` may be passed to reuse :func:`prefix_sums` across batches;
-    ``threads`` > 1 spreads the candidates over threads.
+    ``threads`` > 1 spreads the candidates over threads. ``veto_kg_m2`` (None: off) blocks the
+    candidates that sweep an obstacle cell (module docstring); ``veto_prefix`` reuses
+    :func:`obstacle_prefix` of the same grid and threshold.
     Raises ValueError for bad candidates (see :func:`check_candidates`).
     """
     n, err = check_candidates(paths, n_poses)
@@ -95,4 +136,9 @@ def score_paths(paths: np.ndarray, n_poses: np.ndarray | None, density_kg_m2: np
     mass = sums * resolution_m * resolution_m
     alpha = velocity_ratio(mass, profile.mass_kg)
     length = path_lengths(paths, n)
-    return Scores(alpha, mass, length, cells, choose(alpha, length))
+    if veto_kg_m2 is None:
+        return Scores(alpha, mass, length, cells, choose(alpha, length))
+    if veto_prefix is None:
+        veto_prefix = obstacle_prefix(density_kg_m2, veto_kg_m2)
+    obst = obstacle_cells(paths, n, origin_xy, resolution_m, veto_prefix, profile)
+    return Scores(alpha, mass, length, cells, choose(alpha, length, blocked=obst > 0), obst)
