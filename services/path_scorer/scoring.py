@@ -91,7 +91,9 @@ def obstacle_prefix(density_kg_m2: np.ndarray, veto_kg_m2: float) -> np.ndarray:
     """:func:`prefix_sums` of the obstacle indicator (density ≥ ``veto_kg_m2``; non-finite cells and
     cells outside the grid are unknown, not obstacles): swept sums of it count obstacle cells."""
     d = np.asarray(density_kg_m2)
-    return prefix_sums((np.isfinite(d) & (d >= veto_kg_m2)).astype(np.float32), 0.0)
+    out = np.zeros((d.shape[0], d.shape[1] + 1))
+    np.cumsum(d >= veto_kg_m2, axis=1, out=out[:, 1:])  # NaN compares False: not an obstacle
+    return out
 
 
 def start_poses(paths: np.ndarray, n_poses: np.ndarray) -> np.ndarray:
@@ -106,6 +108,8 @@ def obstacle_cells(paths: np.ndarray, n_poses: np.ndarray, origin_xy: np.ndarray
                    veto_prefix: np.ndarray, profile: RobotProfile) -> np.ndarray:
     """(K,) obstacle cells each path's footprint sweeps beyond those under its start pose."""
     o = np.asarray(origin_xy, np.float64)
+    if not veto_prefix[:, -1].any():  # no obstacle cell in the grid
+        return np.zeros(len(paths), np.int64)
     swept, _ = swept_density_sums(paths, n_poses, o, resolution_m, veto_prefix, profile.width_m, profile.length_m, 0.0)
     start = start_poses(paths, n_poses)
     here, _ = swept_density_sums(start, None, o, resolution_m, veto_prefix, profile.width_m, profile.length_m, 0.0)
