@@ -22,11 +22,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--recording", required=True, help="scenario recording with camera/raw, lidar/scan, truth/labels")
     p.add_argument("--safety-model", default=None, help="safety model TOML (default: the shipped one)")
     p.add_argument("--every", type=int, default=2, help="use every n-th scan")
-    p.add_argument("--save", default=None, metavar="OUT.npz", help="also write the per-point spectra and labels")
+    p.add_argument("--save", default=None, metavar="OUT.npz",
+                   help="also write the per-point spectra and labels (a labelled set tta fit-classes reads)")
 
 
 def point_spectra(recording: Path, robot: str = "r1", every: int = 2) -> dict:
-    """Per-point camera-band spectra (M, B), truth labels (M,), class names, wavelengths, scan seq (M,)."""
+    """A labelled set of docs/design.md §4.2 (what ``tta fit-classes`` reads): per-point camera-band
+    ``spectra`` (M, B), truth ``labels`` (M,) into ``classes``, ``wavelengths_nm``, and the ``scan`` seq (M,)."""
     from common.camera import default_profile
     from common.frames import CameraRaw, LidarScan, PointLabels
     from common.keys import Keys
@@ -64,7 +66,7 @@ def point_spectra(recording: Path, robot: str = "r1", every: int = 2) -> dict:
         L.append(lab.labels[idx])
         Q.append(np.full(idx.size, seq, np.int32))
         names = list(lab.class_names)
-    return {"spectra": np.concatenate(S), "labels": np.concatenate(L), "class_names": names,
+    return {"spectra": np.concatenate(S), "labels": np.concatenate(L), "classes": names,
             "wavelengths_nm": prof.centres_nm(), "scan": np.concatenate(Q)}
 
 
@@ -75,7 +77,7 @@ def score_spectra(d: dict, safety_model: str | None = None) -> dict:
     from services.fusion.safe import SafetyModel
     from services.fusion.segmentation import DEFAULT_SAFETY_MODEL, METRIC_RANGE
 
-    x, lab, names, wl = d["spectra"], d["labels"], list(d["class_names"]), d["wavelengths_nm"]
+    x, lab, names, wl = d["spectra"], d["labels"], list(d["classes"]), d["wavelengths_nm"]
     truth = np.isin(np.asarray(names)[lab], [c.name for c in PAPER_CLASSES if c.macro == PLANTS])
     v = compute_metric("ndvi", x, wl)
     ndvi = np.zeros(v.size, bool)

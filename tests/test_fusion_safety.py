@@ -140,8 +140,13 @@ def test_sim_spectra_bench_scores_both_methods_on_the_scenarios_own_camera(tmp_p
     rec, out = tmp_path / "p.mcap", tmp_path / "s.json"
     assert main(["sim", "--seconds", "0.2", "--truth-resolution", "0.5", "--lidar-columns", "500", "--seed", "3",
                  "--out", str(rec)]) == 0
-    assert main(["bench", "sim-spectra", "--recording", str(rec), "--every", "1", "--json", str(out)]) == 0
+    saved = tmp_path / "set.npz"
+    assert main(["bench", "sim-spectra", "--recording", str(rec), "--every", "1", "--json", str(out),
+                 "--save", str(saved)]) == 0
     r = json.loads(out.read_text())
+    # the saved set is a labelled set tta fit-classes reads (a class model fitted on the field's own camera)
+    assert main(["fit-classes", str(saved), "--out", str(tmp_path / "field.toml")]) == 0
+    assert "gaussian_mixture" in (tmp_path / "field.toml").read_text()
     assert r["points"] > 200 and r["plants_points"] > 50
     for m in ("ndvi_otsu", "safe"):
         assert 0.0 <= r[m]["f1"] <= 1.0 and "Grass" in r[m]["to_plants_by_class"]
