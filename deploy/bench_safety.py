@@ -30,6 +30,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--recording", required=True, help="safety scenario recording (truth/scene, truth/grid, truth/pose)")
     p.add_argument("--outputs", required=True, help="recording of the pipeline's outputs (odom/pose, grid, paths/scores)")
     p.add_argument("--tol", type=float, default=0.2, help="position tolerance for 'detected' (m)")
+    p.add_argument("--rescore", nargs="*", metavar="KEY=VALUE", default=None,
+                   help="judge the paths of the recorded grids re-scored by today's path scorer (its --opt "
+                        "options, e.g. veto_kg_m2=none), not the recorded paths/scores")
 
 
 def _object_cells(truth, desc: dict, ids: list[int], want: str, tol_m: float) -> np.ndarray:
@@ -81,8 +84,27 @@ def _paths_in_truth(scores, T: np.ndarray) -> np.ndarray:
     return np.concatenate([xy, yaw[..., None]], axis=-1)
 
 
-def safety_scores(recording: Path, outputs: Path, robot: str = "r1", tol_m: float = 0.2) -> dict:
-    """The figures of the module docstring for one run."""
+def rescored(grids: list, options: dict[str, str], cfg=None) -> list:
+    """PathScores of each grid (in order) from the path scorer service object run offline
+    (:meth:`common.service.Runner.offline`: its built-in candidates and options, no Zenoh)."""
+    from common.codec import decode, encode
+    from common.config import TtaConfig
+    from common.service import Runner
+    from services.path_scorer.node import PathScorer
+
+    opts = {k: (None if v == "none" else v) for k, v in options.items()}
+    scorer = PathScorer(cfg or TtaConfig(), opts)
+    runner = Runner.offline(scorer)
+    for g in grids:
+        runner.inbox.push("grid", encode(g), 0)
+        runner.drain()
+    return [decode(p) for p, _ in scorer._publishers["paths_scores"].sent]
+
+
+def safety_scores(recording: Path, outputs: Path, robot: str = "r1", tol_m: float = 0.2,
+                  rescore: dict[str, str] | None = None) -> dict:
+    """The figures of the module docstring for one run (``rescore``: of the grids' paths re-scored
+    with those path scorer options, :func:`rescored`)."""
     from scipy.ndimage import binary_dilation
 
     from common.frames import RobotProfile
@@ -97,7 +119,7 @@ def safety_scores(recording: Path, outputs: Path, robot: str = "r1", tol_m: floa
     truth_poses = list(frames(recording, k.topic("truth_pose")))
     est = list(frames(outputs, k.topic("odom_pose")))
     grids = list(frames(outputs, k.topic("grid")))
-    scores = list(frames(outputs, k.topic("paths_scores")))
+    scores = list(frames(outputs, k.topic("paths_scores"))) if rescore is None else rescored(grids, rescore)
     if truth is None or scene is None:
         return {"reason": "no truth/grid or truth/scene in the recording"}
     desc = json.loads(scene.json_text)
@@ -150,6 +172,7 @@ def safety_scores(recording: Path, outputs: Path, robot: str = "r1", tol_m: floa
                         "chosen_crossing_solid": sum(1 for j in judged if j["chosen_crosses"]),
                         "chosen_crossing_by_object": {n: sum(1 for j in judged if n in j["chosen_crosses"]) for n in solid_xy},
                         "clear_candidate_available": sum(1 for j in judged if j["clear_candidates"]),
+                        "none_chosen": sum(1 for j in judged if j["chosen"] < 0),
                         "chosen_per_score": [j["chosen"] for j in judged]}
     else:
         out["paths"] = {"reason": "no paths/scores with paths"}
@@ -195,7 +218,11 @@ def _grid_figures(g, truth, T, masks, tol_m, binary_dilation, M) -> dict:
 def main(args: argparse.Namespace) -> int:
     from common.bench_report import write_json
 
-    res = safety_scores(Path(args.recording), Path(args.outputs), args.robot or "r1", args.tol)
+    bad = [p for p in (args.rescore or []) if "=" not in p]
+    if bad:
+        raise ValueError(f"--rescore: expected KEY=VALUE, got {bad[0]!r}")
+    rescore = None if args.rescore is None else dict(p.split("=", 1) for p in args.rescore)
+    res = safety_scores(Path(args.recording), Path(args.outputs), args.robot or "r1", args.tol, rescore)
     grid = res.get("grid", {})
     for name, row in grid.get("solid_green", {}).items():
         print(f"{name:22s} median={row.get('density_median_kg_m2')} kg/m² share>=1000={row.get('share_ge_1000')} "
@@ -212,6 +239,8 @@ def main(args: argparse.Namespace) -> int:
         print(f"       on the truth grid: chosen={last['truth_chosen']} alphas={last['truth_alphas']}")
         print(f"       truth cells of solid green objects under each candidate: {last['crossed_truth_cells']}; chosen crossing a solid green object in "
               f"{paths['chosen_crossing_solid']}/{paths['judged']} scores {paths['chosen_crossing_by_object']}")
+        if "none_chosen" in paths:
+            print(f"       every candidate blocked by the veto in {paths['none_chosen']}/{paths['judged']} scores")
     for key in ("reason",):
         if key in res:
             print(res[key])

@@ -119,3 +119,17 @@ def test_the_bench_footprint_covers_what_lies_under_the_robot_rectangle():
     turned = np.array([[0.0, 0.0, np.pi / 2]])
     assert _footprint_hits(turned, np.array([[0.0, 0.55]]), 1.2, 0.8) and not _footprint_hits(turned, np.array([[0.55, 0.0]]), 1.2, 0.8)
     assert not _footprint_hits(path, np.zeros((0, 2)), 1.2, 0.8)
+
+
+def test_rescoring_recorded_grids_applies_the_scorers_veto_and_its_options():
+    from common.frames import Grid
+    from deploy.bench_safety import rescored
+
+    d = np.full((120, 120), 20.0, np.float32)  # grass; the robot (LiDAR at 0, 0) looks along +x
+    d[58:62, 60:62] = 2400.0                   # a post 3.0–3.2 m ahead, on the straight arc
+    g = Grid(robot="r1", seq=4, stamp_ns=10, frame_id="world", origin_xy=np.array([-3.0, -6.0]), resolution_m=0.1,
+             layers={"density_kg_m2": d, "known": np.ones_like(d)}, robot_xy_yaw=np.array([0.0, 0.0, 0.0]))
+    on, off = rescored([g], {})[0], rescored([g], {"veto_kg_m2": "none"})[0]
+    assert on.grid_seq == off.grid_seq == 4 and np.array_equal(on.alpha, off.alpha)
+    assert off.obstacle_cells is None and on.obstacle_cells[3] > 0  # the straight arc (#3) sweeps the post
+    assert on.chosen >= 0 and on.obstacle_cells[on.chosen] == 0
