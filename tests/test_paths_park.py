@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from matplotlib.path import Path as MPath
 
-from common.config import PAPER_CLASSES
+from common.config import OBSTACLE_KG_M2, PAPER_CLASSES
 from common.frames import PathScores, RobotProfile
 from services.path_scorer.pictures import plot_scores
 from services.path_scorer.scoring import score_paths
@@ -118,6 +118,9 @@ def test_paper_example_trees_unknown_grass_alphas_and_grass_chosen(park, tmp_pat
     assert 0.55 <= unknown <= 0.8, unknown
     assert 0.85 <= grass <= 0.97, grass
     assert sc.chosen == 2
+    # with the obstacle veto (the service's default): the path into the trees is blocked, the same choice
+    vetoed = score_paths(paths, None, d, grid.origin_xy, res, profile, veto_kg_m2=OBSTACLE_KG_M2)
+    assert vetoed.obstacle_cells[0] > 0 and vetoed.obstacle_cells[2] == 0 and vetoed.chosen == 2
     frame = PathScores(robot=grid.robot, seq=0, stamp_ns=grid.stamp_ns, frame_id="world", alpha=sc.alpha,
                        swept_mass_kg=sc.swept_mass_kg, length_m=sc.length_m, chosen=sc.chosen, paths=paths,
                        grid_seq=grid.seq)
