@@ -292,3 +292,30 @@ class MapKeeper:
         if self.store:
             self.sync()
             self.store.close()
+
+
+def warm_up(classes: list[ClassSpec]) -> None:
+    """Compile (or load from numba's cache) every kernel of the keeper with the types a run calls
+    them with: two small clouds, encoded and decoded as the service receives them (read-only arrays),
+    through a throwaway in-memory keeper (ingest, free-space clearing, eviction, changes). numba's
+    first call in a process costs ~1 s of CPU (its typing context), which would otherwise fall on
+    the first clouds."""
+    from common.codec import decode, encode
+
+    names = [c.name for c in classes]
+    rng = np.random.default_rng(0)
+    keeper = MapKeeper(KeeperSettings(clear_every=2, evict_every_s=0.0), classes)
+    for seq in (1, 2):
+        n = 64
+        pts = (rng.normal(size=(n, 3)) * [4.0, 4.0, 0.5]).astype(np.float32)
+        cp = np.zeros((n, len(names)), np.float32)
+        cp[:, 0] = 1.0
+        cloud = DensityCloud(robot="warm_up", seq=seq, stamp_ns=seq * 100_000_000, frame_id="lidar", points=pts,
+                             density_kg_m2=np.ones(n, np.float32), class_prob=cp, class_names=names,
+                             index=np.zeros(n, np.float32), in_fov=np.arange(n) % 2 == 0, T_world_lidar=np.eye(4))
+        keeper.ingest(decode(encode(cloud), DensityCloud))
+        keeper.evict(np.zeros(2), seq * 100_000_000)
+        keeper.take_changes()
+    main, side = keeper.map.near(np.full(3, -1e3), np.full(3, 1e3))  # what a scan's beams may not have met
+    keeper.map.stopped_in(main[:1], side[:1])
+    keeper.map.see_through(main[:1], side[:1], keeper.s.clear_l_miss, keeper.s.clear_l_remove, hit_before_ns=0)

@@ -22,6 +22,7 @@ docs/benchmarks.md §8.
 """
 from __future__ import annotations
 
+import threading
 from typing import Any
 
 import numpy as np
@@ -32,7 +33,7 @@ from common.frames import DensityCloud, DensityEstimate, Frame, MapUpdate, Pose
 from common.options import settings_from
 from common.service import Input, Output, QueryError, Service
 from common.voxel_index import unpack_keys
-from services.map_keeper.keeper import CloudRejected, KeeperSettings, MapKeeper
+from services.map_keeper.keeper import CloudRejected, KeeperSettings, MapKeeper, warm_up
 from services.map_keeper.options import Options
 from services.map_keeper.voxels import VoxelView
 
@@ -62,6 +63,18 @@ class MapKeeperService(Service):
         self._since_update = 0
 
     def setup(self) -> None:
+        # the compiled kernels in the background (numba's first call costs ~1 s of CPU): neither the
+        # liveliness token nor the first clouds should wait for them (services/map_keeper/kernels.py)
+        classes = self.cfg.classes
+
+        def warm() -> None:
+            try:
+                warm_up(classes)
+                self.log.info("kernel_ready service=%s", self.name)
+            except Exception as e:  # never fatal: the first cloud compiles again and reports
+                self.log.error("kernel_warmup_failed service=%s error=%r", self.name, e)
+
+        threading.Thread(target=warm, name="map-keeper-warmup", daemon=True).start()
         self.keeper = MapKeeper(self.settings, self.cfg.classes, self.data_dir, self.log)
         if not self.data_dir:
             self.log.info("map_memory_only service=%s (no --opt data_dir: nothing persists)", self.name)

@@ -33,7 +33,8 @@ import numpy as np
 
 from common.slot_columns import SlotColumns
 from common.sorted_keys import concat_ranges
-from common.voxel_index import BIAS, SortedIndex, key_i, key_j, pack_ijk, unpack_keys
+from common.voxel_index import BIAS, SortedIndex, key_i, key_j, pack_ijk, row_bounds, unpack_keys
+from services.map_keeper.kernels import box_positions, count_stops, fold_delta, gather_view, miss
 
 UNKNOWN_CLASS = 255
 
@@ -248,15 +249,12 @@ class VoxelMap:
             if len(ix.side_keys) > max(self.BUFFER_MIN, len(ix.main_keys) // 8):
                 ix.merge()
         c = self._cols
-        h_old = c["hits"][slot]
-        h_new = h_old + delta.count
-        c["dmean"][slot] = (c["dmean"][slot] * h_old.astype(np.float32) + delta.dsum) / h_new.astype(np.float32)
-        c["dmax"][slot] = np.maximum(c["dmax"][slot], delta.dmax)  # densities are >= 0, new slots start at 0
-        c["hits"][slot] = h_new
-        c["logodds"][slot] = logodds_update(c["logodds"][slot], delta.logit_obs, self.clamp)
-        c["class_score"][slot] += delta.class_sum[:, : self.n_classes]
-        c["last_seen"][slot] = delta.stamp_ns
-        c["occ"][slot] = np.minimum(c["occ"][slot] + np.float32(self.occ_hit), np.float32(self.occ_max))
+        # one compiled pass over the rows (kernels.fold_delta: the arithmetic of logodds_update and
+        # of a gather and scatter per column, in float32): densities are >= 0, new slots start at 0
+        fold_delta(slot, delta.count, delta.dmax, delta.dsum, delta.logit_obs,
+                   np.ascontiguousarray(delta.class_sum[:, : self.n_classes]), np.int64(delta.stamp_ns), self.clamp,
+                   self.occ_hit, self.occ_max, c["hits"], c["dmean"], c["dmax"], c["logodds"], c["class_score"],
+                   c["last_seen"], c["occ"])
         return slot
 
     def near(self, lo_m: np.ndarray, hi_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -264,7 +262,16 @@ class VoxelMap:
         [lo_m, hi_m] (metres), without merging the side index: O(voxels in the box's i range)."""
         lo = np.floor(np.asarray(lo_m, np.float64) / self.voxel_size_m).astype(np.int64)
         hi = np.floor(np.asarray(hi_m, np.float64) / self.voxel_size_m).astype(np.int64)
-        return self.index.box_positions(lo, hi)
+        # SortedIndex.box_positions in one compiled pass per run (no decoded j, k arrays, no mask)
+        lo = np.clip(lo, -BIAS, BIAS - 1)
+        hi = np.clip(hi, -BIAS, BIAS - 1)
+        k_lo, k_hi = row_bounds(lo[0], hi[0])
+        out = []
+        for k in (self.index.main_keys, self.index.side_keys):
+            a = int(np.searchsorted(k, k_lo)[0])
+            b = int(np.searchsorted(k, k_hi, side="right")[0])
+            out.append(box_positions(k, a, b, int(lo[1]), int(hi[1]), int(lo[2]), int(hi[2])))
+        return out[0], out[1]
 
     def keys_at(self, main_pos: np.ndarray, side_pos: np.ndarray) -> np.ndarray:
         """Keys at positions of :meth:`near` (main first, then side)."""
@@ -279,12 +286,8 @@ class VoxelMap:
         slots = self.index.slots_at(main_pos, side_pos)
         if not len(slots):
             return np.zeros(0, np.int64)
-        occ = c["occ"][slots] - np.float32(l_miss)
-        c["occ"][slots] = occ
-        c["misses"][slots] += 1
-        gone = occ <= l_remove
-        if hit_before_ns is not None:
-            gone &= c["last_seen"][slots] < hit_before_ns
+        gone = miss(slots, c["occ"], c["misses"], c["last_seen"], float(l_miss), float(l_remove),
+                    np.int64(0 if hit_before_ns is None else hit_before_ns), hit_before_ns is not None)
         if gone.any():
             # the bottom voxel of a column (nothing below it within BOTTOM_DEPTH voxels) and the
             # GROUND_KEEP voxels right above it are kept: the ground (a layer a voxel or two thick
@@ -309,7 +312,7 @@ class VoxelMap:
         (:meth:`services.map_keeper.clearing.RangeImage.beam_test`): ``stops`` + 1."""
         slots = self.index.slots_at(main_pos, side_pos)
         if len(slots):
-            self._cols["stops"][slots] += 1
+            count_stops(slots, self._cols["stops"])
 
     def remove(self, keys: np.ndarray) -> np.ndarray:
         """Remove ``keys`` (those present); returns the keys removed."""
@@ -428,15 +431,16 @@ class VoxelMap:
     def _view(self, keys: np.ndarray, s: np.ndarray) -> VoxelView:
         """The voxels of ``keys`` (sorted) held in slots ``s``."""
         c = self._cols
-        score = c["class_score"][s]
-        cls = np.where(score.sum(axis=1) > 0, np.argmax(score, axis=1), UNKNOWN_CLASS).astype(np.uint8)
+        # one compiled gather of every column (kernels.gather_view), the class argmax and score sums with it
+        hits, dmax, dmean, lo, seen, misses, stops, score, tot, cls = gather_view(
+            np.ascontiguousarray(s), c["hits"], c["dmax"], c["dmean"], c["logodds"], c["class_score"], c["last_seen"],
+            c["misses"], c["stops"], UNKNOWN_CLASS)
         d = self.class_density_kg_m2
-        return VoxelView(ijk=unpack_keys(keys), hits=c["hits"][s].copy(), density_max_kg_m2=c["dmax"][s].copy(),
-                         density_mean_kg_m2=c["dmean"][s].copy(), p_plants=sigmoid(c["logodds"][s]).astype(np.float32),
-                         class_id=cls, last_seen_ns=c["last_seen"][s].copy(), density_kg_m2=evidence_density(score, d),
+        return VoxelView(ijk=unpack_keys(keys), hits=hits, density_max_kg_m2=dmax, density_mean_kg_m2=dmean,
+                         p_plants=sigmoid(lo).astype(np.float32), class_id=cls, last_seen_ns=seen,
+                         density_kg_m2=evidence_density(score, d),
                          density_raised_kg_m2=evidence_density(score, d, ~self.class_is_surface),
-                         spectral_points=score.sum(axis=1, dtype=np.float32), beam_through=c["misses"][s].copy(),
-                         beam_stopped=c["stops"][s].copy())
+                         spectral_points=tot, beam_through=misses, beam_stopped=stops)
 
     # snapshot ---------------------------------------------------------------------------------
     def state(self) -> dict[str, np.ndarray]:

@@ -1,0 +1,117 @@
+"""The map keeper's per-voxel passes, compiled (numba, one thread, no temporaries).
+
+Each kernel does in one loop what the numpy version did in one fancy-index gather and one scatter per
+column (8 columns and the (M, C) class scores per cloud), with the same arithmetic in the same
+precision and order, so the map and every MapUpdate are bit-identical to it (tests/test_map_kernels.py
+compares each with a plain numpy version on random inputs):
+
+- :func:`fold_delta`: :meth:`VoxelMap.apply`'s update of the voxels' columns with one cloud's delta.
+- :func:`gather_view`: the columns of a :class:`VoxelView` (copies), the most likely class and the
+  summed class scores. The evidence densities stay numpy (their matrix product goes through BLAS,
+  whose summation order a loop does not reproduce).
+- :func:`box_positions`: the entries of a sorted key run whose (j, k) lie in a box, within an i range.
+- :func:`count_stops`, :func:`miss`: free-space clearing's counters and occupancy decrements.
+- :func:`group_sums`: :func:`aggregate`'s per-voxel reductions over points sorted by key.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from common.voxel_index import BIAS, BITS, MASK
+
+
+@njit(cache=True, nogil=True)
+def fold_delta(slot, count, dmax, dsum, logit_obs, class_sum, stamp_ns, clamp, occ_hit, occ_max,
+               hits, dmean, dmx, logodds, class_score, last_seen, occ):  # pragma: no cover - compiled
+    """One delta's rows (``count`` … ``class_sum``) into the columns at ``slot`` (unique): hits,
+    running mean and max of density, Plants log-odds (clamped to ±``clamp``), class scores, stamp,
+    occupancy (+``occ_hit``, at most ``occ_max``). float32 arithmetic like the numpy columns'."""
+    C = class_score.shape[1]
+    lo, hi = np.float32(-clamp), np.float32(clamp)
+    oh, om = np.float32(occ_hit), np.float32(occ_max)
+    for n in range(slot.shape[0]):
+        s = slot[n]
+        h_old = hits[s]
+        h_new = np.uint32(h_old + count[n])
+        dmean[s] = (dmean[s] * np.float32(h_old) + dsum[n]) / np.float32(h_new)
+        a, b = dmx[s], dmax[n]
+        dmx[s] = a if (a >= b or a != a) else b  # np.maximum: NaN propagates, ties keep the first
+        hits[s] = h_new
+        v = logodds[s] + logit_obs[n]
+        logodds[s] = hi if v > hi else (lo if v < lo else v)
+        for j in range(C):
+            class_score[s, j] += class_sum[n, j]
+        last_seen[s] = stamp_ns
+        o = occ[s] + oh
+        occ[s] = o if o < om else om
+
+
+@njit(cache=True, nogil=True)
+def gather_view(s, hits, dmax, dmean, logodds, class_score, last_seen, misses, stops, unknown):  # pragma: no cover - compiled
+    """The columns at slots ``s`` (new arrays), the class scores (M, C), their row sums (float32,
+    summed in column order as numpy's ``sum(axis=1)``) and the most likely class (the first
+    maximum; ``unknown`` where the scores sum to 0)."""
+    M, C = s.shape[0], class_score.shape[1]
+    h = np.empty(M, hits.dtype)
+    dx = np.empty(M, dmax.dtype)
+    dm = np.empty(M, dmean.dtype)
+    lo = np.empty(M, logodds.dtype)
+    ls = np.empty(M, last_seen.dtype)
+    mi = np.empty(M, misses.dtype)
+    st = np.empty(M, stops.dtype)
+    sc = np.empty((M, C), class_score.dtype)
+    tot = np.empty(M, np.float32)
+    cls = np.empty(M, np.uint8)
+    for n in range(M):
+        q = s[n]
+        h[n], dx[n], dm[n], lo[n] = hits[q], dmax[q], dmean[q], logodds[q]
+        ls[n], mi[n], st[n] = last_seen[q], misses[q], stops[q]
+        t = np.float32(0.0)
+        best, arg = class_score[q, 0], 0
+        for j in range(C):
+            v = class_score[q, j]
+            sc[n, j] = v
+            t += v
+            if v > best:
+                best, arg = v, j
+        tot[n] = t
+        cls[n] = arg if t > 0 else unknown
+    return h, dx, dm, lo, ls, mi, st, sc, tot, cls
+
+
+@njit(cache=True, nogil=True)
+def box_positions(keys, a, b, j_lo, j_hi, k_lo, k_hi):  # pragma: no cover - compiled
+    """Positions p in [a, b) of the sorted keys whose j and k fields lie in [j_lo, j_hi] × [k_lo, k_hi]."""
+    out = np.empty(max(b - a, 0), np.int64)
+    n = 0
+    for p in range(a, b):
+        k = keys[p]
+        j = ((k >> BITS) & MASK) - BIAS
+        z = (k & MASK) - BIAS
+        if j >= j_lo and j <= j_hi and z >= k_lo and z <= k_hi:
+            out[n] = p
+            n += 1
+    return out[:n]
+
+
+@njit(cache=True, nogil=True)
+def count_stops(slots, stops):  # pragma: no cover - compiled
+    """``stops`` + 1 at ``slots``."""
+    for n in range(slots.shape[0]):
+        stops[slots[n]] += 1
+
+
+@njit(cache=True, nogil=True)
+def miss(slots, occ, misses, last_seen, l_miss, l_remove, hit_before_ns, check_age):  # pragma: no cover - compiled
+    """Occupancy −``l_miss`` (float32) and ``misses`` + 1 at ``slots``; returns the mask of those now at or
+    below ``l_remove`` (and, with ``check_age``, last hit before ``hit_before_ns``)."""
+    gone = np.zeros(slots.shape[0], np.bool_)
+    dl, rm = np.float32(l_miss), np.float32(l_remove)  # numpy compares a float32 column with a float in float32
+    for n in range(slots.shape[0]):
+        q = slots[n]
+        o = occ[q] - dl
+        occ[q] = o
+        misses[q] += 1
+        gone[n] = o <= rm and (not check_age or last_seen[q] < hit_before_ns)
+    return gone

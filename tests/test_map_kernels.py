@@ -1,0 +1,115 @@
+"""The map keeper's compiled kernels (services/map_keeper/kernels.py) against plain numpy versions of
+the same passes (what voxels.py did before them), on random inputs: the results must be identical,
+bit for bit, since the map and every MapUpdate are."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.voxel_index import BIAS, key_j, key_k, pack_ijk
+from services.map_keeper import kernels
+
+CLAMP, OCC_HIT, OCC_MAX = 4.0, 1.0, 3.0
+
+
+def _columns(rng: np.random.Generator, S: int, C: int) -> dict[str, np.ndarray]:
+    """Random map columns of ``S`` slots, some of them fresh (all zero), some at the clamps."""
+    c = {"hits": rng.integers(0, 50, S).astype(np.uint32), "dmean": rng.random(S).astype(np.float32) * 30,
+         "dmax": rng.random(S).astype(np.float32) * 60, "logodds": rng.normal(0, 3, S).clip(-4, 4).astype(np.float32),
+         "class_score": (rng.random((S, C)) * (rng.random((S, C)) < 0.4) * 9).astype(np.float32),
+         "last_seen": rng.integers(0, 10**12, S), "occ": rng.choice(np.float32([-0.75, 0.25, 1, 2.25, 3]), S),
+         "misses": rng.integers(0, 9, S).astype(np.uint32), "stops": rng.integers(0, 9, S).astype(np.uint32)}
+    fresh = rng.random(S) < 0.2
+    for a in c.values():
+        a[fresh] = 0
+    return c
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_fold_delta_is_the_numpy_column_update(seed):
+    rng = np.random.default_rng(seed)
+    S, C, M = 5000, 7, 2000
+    c = _columns(rng, S, C)
+    slot = rng.permutation(S)[:M].astype(np.int32)
+    count = rng.integers(1, 40, M).astype(np.uint32)
+    dmax = (rng.random(M) * 80).astype(np.float32)
+    dsum = (dmax * count * rng.random(M)).astype(np.float32)
+    logit_obs = np.where(rng.random(M) < 0.5, rng.normal(0, 2.5, M), 0).astype(np.float32)
+    class_sum = (rng.random((M, C + 1)) * 5).astype(np.float32)  # one column more than the map: ignored
+    stamp = 123_456_789_012
+    want = {k: v.copy() for k, v in c.items()}
+    h_old = want["hits"][slot]
+    h_new = h_old + count
+    want["dmean"][slot] = (want["dmean"][slot] * h_old.astype(np.float32) + dsum) / h_new.astype(np.float32)
+    want["dmax"][slot] = np.maximum(want["dmax"][slot], dmax)
+    want["hits"][slot] = h_new
+    want["logodds"][slot] = np.clip(want["logodds"][slot] + logit_obs, -CLAMP, CLAMP)
+    want["class_score"][slot] += class_sum[:, :C]
+    want["last_seen"][slot] = stamp
+    want["occ"][slot] = np.minimum(want["occ"][slot] + np.float32(OCC_HIT), np.float32(OCC_MAX))
+    kernels.fold_delta(slot, count, dmax, dsum, logit_obs, np.ascontiguousarray(class_sum[:, :C]), np.int64(stamp),
+                       CLAMP, OCC_HIT, OCC_MAX, c["hits"], c["dmean"], c["dmax"], c["logodds"], c["class_score"],
+                       c["last_seen"], c["occ"])
+    for k in want:
+        assert want[k].dtype == c[k].dtype and want[k].tobytes() == c[k].tobytes(), k
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_gather_view_is_the_numpy_gather(seed):
+    rng = np.random.default_rng(seed)
+    S, C, M = 5000, 7, 3000
+    c = _columns(rng, S, C)
+    c["class_score"][rng.random(S) < 0.1, 2:4] = 5.0  # ties: the first maximum wins
+    s = rng.integers(0, S, M).astype(np.int32)
+    h, dx, dm, lo, ls, mi, st, sc, tot, cls = kernels.gather_view(s, c["hits"], c["dmax"], c["dmean"], c["logodds"],
+                                                                  c["class_score"], c["last_seen"], c["misses"],
+                                                                  c["stops"], 255)
+    score = c["class_score"][s]
+    want_cls = np.where(score.sum(axis=1) > 0, np.argmax(score, axis=1), 255).astype(np.uint8)
+    for got, want in [(h, c["hits"][s]), (dx, c["dmax"][s]), (dm, c["dmean"][s]), (lo, c["logodds"][s]),
+                      (ls, c["last_seen"][s]), (mi, c["misses"][s]), (st, c["stops"][s]), (sc, score),
+                      (tot, score.sum(axis=1, dtype=np.float32)), (cls, want_cls)]:
+        assert got.dtype == want.dtype and got.shape == want.shape and got.tobytes() == want.tobytes()
+    assert (cls == 255).any() and (cls != 255).any()
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_box_positions_is_the_numpy_mask(seed):
+    rng = np.random.default_rng(seed)
+    keys = np.unique(pack_ijk(rng.integers(-60, 60, (20000, 3))))
+    lo, hi = rng.integers(-50, 0, 3), rng.integers(0, 50, 3)
+    a, b = int(np.searchsorted(keys, keys[len(keys) // 5])), int(np.searchsorted(keys, keys[4 * len(keys) // 5]))
+    got = kernels.box_positions(keys, a, b, int(lo[1]), int(hi[1]), int(lo[2]), int(hi[2]))
+    kk = keys[a:b]
+    j, z = key_j(kk), key_k(kk)
+    want = a + np.flatnonzero((j >= lo[1]) & (j <= hi[1]) & (z >= lo[2]) & (z <= hi[2]))
+    assert got.dtype == np.int64 and np.array_equal(got, want) and len(want)
+    assert not len(kernels.box_positions(keys, 5, 5, -BIAS, BIAS - 1, -BIAS, BIAS - 1))
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_count_stops_and_miss_are_the_numpy_updates(seed):
+    rng = np.random.default_rng(seed)
+    S = 5000
+    c = _columns(rng, S, 7)
+    slots = rng.permutation(S)[:1500].astype(np.int32)
+    # l_remove not representable in float32, and voxels that land on float32(l_remove) exactly: the
+    # comparison is numpy's, in float32 (float32(-0.7) > -0.7)
+    l_miss, l_remove, before = 0.5, -0.7, int(np.median(c["last_seen"]))
+    c["occ"][slots[::7]] = np.float32(l_remove) + np.float32(l_miss)
+    want = {k: v.copy() for k, v in c.items()}
+    want["stops"][slots] += 1
+    kernels.count_stops(slots, c["stops"])
+    occ = want["occ"][slots] - np.float32(l_miss)
+    want["occ"][slots] = occ
+    want["misses"][slots] += 1
+    gone_any = occ <= l_remove
+    gone_old = gone_any & (want["last_seen"][slots] < before)
+    for check_age, want_gone in ((False, gone_any), (True, gone_old)):
+        cc = {k: v.copy() for k, v in c.items()}
+        gone = kernels.miss(slots, cc["occ"], cc["misses"], cc["last_seen"], l_miss, l_remove, np.int64(before),
+                            check_age)
+        assert np.array_equal(gone, want_gone) and want_gone.any() and not want_gone.all()
+        assert want_gone[::7].any()
+        for k in want:
+            assert want[k].tobytes() == cc[k].tobytes(), k
