@@ -113,3 +113,72 @@ def test_count_stops_and_miss_are_the_numpy_updates(seed):
         assert want_gone[::7].any()
         for k in want:
             assert want[k].tobytes() == cc[k].tobytes(), k
+
+
+@pytest.mark.parametrize("C", [1, 3, 7, 8, 9, 16, 23, 128])
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_row_sums_and_the_view_sums_are_numpys_sum_bit_for_bit(C, dtype):
+    """numpy sums a row pairwise (8 running sums from 8 values on): the kernels must add in its order."""
+    rng = np.random.default_rng(C)
+    M = 4000
+    s = (rng.random((M, C)) * 10.0 ** rng.uniform(-4, 4, (M, C)) * (rng.random((M, C)) < 0.7)).astype(dtype)
+    got = kernels.row_sums(s)
+    assert got.dtype == dtype and got.tobytes() == s.sum(axis=1).tobytes()
+    if dtype == np.float32:
+        S = 6000
+        c = _columns(rng, S, C)
+        c["class_score"] = (rng.random((S, C)) * 10.0 ** rng.uniform(-4, 4, (S, C))).astype(np.float32)
+        slots = rng.integers(0, S, M).astype(np.int32)
+        tot = kernels.gather_view(slots, c["hits"], c["dmax"], c["dmean"], c["logodds"], c["class_score"],
+                                  c["last_seen"], c["misses"], c["stops"], 255)[8]
+        assert tot.tobytes() == c["class_score"][slots].sum(axis=1, dtype=np.float32).tobytes()
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_box_test_reads_in_place_what_beam_test_says_of_the_gathered_keys(seed):
+    """RangeImage.box_test (the keeper's clearing pass over a box of its index) against beam_test of
+    the same voxels gathered: the same voxels seen through and stopped in."""
+    from services.map_keeper.clearing import STOPPED, THROUGH, ClearingSettings, RangeImage
+
+    rng = np.random.default_rng(seed)
+    # a scan: returns on a ground 1.5 m below and on posts 2-15 m out, from a tilted sensor
+    az = rng.uniform(-np.pi, np.pi, 20000)
+    el = np.radians(rng.uniform(-16, 15, 20000))
+    d = np.column_stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    r = np.where(d[:, 2] < -0.05, -1.5 / np.minimum(d[:, 2], -1e-3), rng.uniform(2, 15, len(d)))
+    pts = (d * np.minimum(r, 25.0)[:, None]).astype(np.float32)
+    T = np.eye(4)
+    c, s_ = np.cos(0.3), np.sin(0.3)
+    T[:3, :3] = [[c, -s_, 0], [s_, c, 0], [0, 0, 1]]
+    T[:3, 3] = [3.2, -1.7, 1.5]
+    keys = np.unique(pack_ijk(rng.integers([-120, -150, -5], [180, 130, 40], (200000, 3))))
+    img = RangeImage(pts, ClearingSettings())
+    a, b = int(np.searchsorted(keys, keys[len(keys) // 10])), int(np.searchsorted(keys, keys[-len(keys) // 10]))
+    box = (-100, 90, -3, 30)
+    kk = keys[a:b]
+    inside = a + np.flatnonzero((key_j(kk) >= box[0]) & (key_j(kk) <= box[1]) & (key_k(kk) >= box[2]) &
+                                (key_k(kk) <= box[3]))
+    code = img.beam_test(keys[inside], 0.1, T)
+    through, stopped = img.box_test(keys, a, b, box, 0.1, T)
+    assert np.array_equal(through, inside[code == THROUGH]) and np.array_equal(stopped, inside[code == STOPPED])
+    assert len(through) > 100 and len(stopped) > 10
+
+
+def test_aggregate_picks_the_class_columns_as_a_mapped_copy_would():
+    from services.map_keeper.voxels import aggregate
+
+    rng = np.random.default_rng(3)
+    N, C = 30000, 6
+    pts = rng.normal(0, 3, (N, 3))
+    cp = rng.dirichlet(np.ones(C), N).astype(np.float32)
+    cols = [4, -1, 0, 2, 5, -1, 1]  # the map's 7 classes in the cloud's columns (two it lacks)
+    mapped = np.zeros((N, len(cols)), np.float32)
+    for j, col in enumerate(cols):
+        if col >= 0:
+            mapped[:, j] = cp[:, col]
+    args = (pts, rng.random(N).astype(np.float32) * 9, rng.random(N), None, rng.random(N) < 0.1, 7, 0.1)
+    want = aggregate(*args[:3], mapped, *args[4:])
+    got = aggregate(*args[:3], cp, *args[4:], class_columns=cols)
+    for f in ("keys", "count", "dmax", "dsum", "n_sem", "logit_obs", "class_sum"):
+        assert getattr(got, f).tobytes() == getattr(want, f).tobytes(), f
+    assert want.class_sum[:, 1].max() == 0 and want.class_sum.max() > 0

@@ -148,6 +148,58 @@ def _seen_through(keys: np.ndarray, voxel_size_m: float, R: np.ndarray, t: np.nd
     return out
 
 
+@njit(cache=True)
+def _box_beam_test(keys: np.ndarray, a: int, b: int, j_lo: int, j_hi: int, k_lo: int, k_hi: int,
+                   voxel_size_m: float, R: np.ndarray, t: np.ndarray, rng: np.ndarray, dia: np.ndarray,
+                   sel: np.ndarray, d_az: float, d_el: float, n_az: int, n_el: int, rmin: float, rmax: float,
+                   margin: float, rel: float, footprint: float, stop: float):
+    """:func:`_seen_through` of the sorted ``keys[a:b]`` whose j and k fields lie in [j_lo, j_hi] ×
+    [k_lo, k_hi], read in place instead of gathered: the positions (ascending) of those seen through,
+    and of those a beam stopped in (most voxels near the sensor get neither). The same arithmetic as
+    :func:`_seen_through`, line for line (a shared per-voxel function, even inlined, ran 1.4× slower;
+    tests/test_map_clearing.py compares the two)."""
+    bias, mask = 1 << 20, (1 << 21) - 1
+    half = footprint * voxel_size_m
+    through = np.empty(max(b - a, 0), np.int64)
+    stopped = np.empty(max(b - a, 0), np.int64)
+    nt = ns = 0
+    for p in range(a, b):
+        k = keys[p]
+        j = ((k >> 21) & mask) - bias
+        kz = (k & mask) - bias
+        if j < j_lo or j > j_hi or kz < k_lo or kz > k_hi:
+            continue
+        dx = ((k >> 42) - bias + 0.5) * voxel_size_m - t[0]
+        dy = (((k >> 21) & mask) - bias + 0.5) * voxel_size_m - t[1]
+        dz = ((k & mask) - bias + 0.5) * voxel_size_m - t[2]
+        x = dx * R[0, 0] + dy * R[1, 0] + dz * R[2, 0]
+        y = dx * R[0, 1] + dy * R[1, 1] + dz * R[2, 1]
+        z = dx * R[0, 2] + dy * R[1, 2] + dz * R[2, 2]
+        r = math.sqrt(x * x + y * y + z * z)
+        if r < rmin or r > rmax:
+            continue
+        bn = _bin(x, y, z, r, d_az, d_el, n_az, n_el)
+        if bn < 0:
+            continue
+        near = rng[bn]
+        if not math.isfinite(near):
+            continue
+        tol = margin + rel * r
+        if near < r - stop or (near > r + stop and near <= r + tol):
+            continue
+        de = abs(z / r - sel[bn]) * r
+        da = abs(_diamond(x, y) - dia[bn])
+        da = min(da, 4.0 - da) * r
+        if de <= half and da <= half:
+            if near > r + tol:
+                through[nt] = p
+                nt += 1
+            else:
+                stopped[ns] = p
+                ns += 1
+    return through[:nt].copy(), stopped[:ns].copy()
+
+
 class RangeImage:
     """One scan as seen from its sensor: per (azimuth, elevation) bin the nearest return's range (m)
     and direction, LiDAR frame, elevations within ±asin(:data:`_SIN_MAX`) (30°). Bins are about the
@@ -163,6 +215,18 @@ class RangeImage:
         self.n_el = int(math.ceil(2 * _SIN_MAX / self.d_el))
         self.nearest, self._dia, self._sel = _nearest_per_bin(np.ascontiguousarray(points_lidar, np.float32), self.d_az,
                                                               self.d_el, self.n_az, self.n_el)
+
+    def box_test(self, keys: np.ndarray, a: int, b: int, jk_box: tuple[int, int, int, int], voxel_size_m: float,
+                 T_world_lidar: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`beam_test` of the sorted packed ``keys[a:b]`` whose (j, k) lie in ``jk_box`` (j_lo,
+        j_hi, k_lo, k_hi; inclusive), read in place: (positions seen through, positions a beam
+        stopped in), each ascending; the others learnt nothing."""
+        s = self.s
+        T = np.asarray(T_world_lidar, np.float64)
+        return _box_beam_test(keys, int(a), int(b), *(int(v) for v in jk_box), float(voxel_size_m),
+                              np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]), self.nearest, self._dia,
+                              self._sel, self.d_az, self.d_el, self.n_az, self.n_el, s.min_range_m, s.range_m,
+                              s.margin_m, s.margin_rel, s.footprint, s.stop_m)
 
     def seen_through(self, keys: np.ndarray, voxel_size_m: float, T_world_lidar: np.ndarray) -> np.ndarray:
         """(M,) bool: a beam passed through the central part of each voxel of ``keys`` (packed, world

@@ -19,7 +19,7 @@ from common.geometry import transform_points
 from common.plants import plants_probability
 from common.sorted_keys import find_sorted
 from common.voxel_index import pack_ijk
-from services.map_keeper.clearing import STOPPED, THROUGH, ClearingSettings, RangeImage
+from services.map_keeper.clearing import ClearingSettings, RangeImage
 from services.map_keeper.store import T_DELTA, T_EVICT, MapStore
 from services.map_keeper.voxels import VoxelDelta, VoxelMap, VoxelView, aggregate
 
@@ -157,13 +157,11 @@ class MapKeeper:
         names = list(cloud.class_names)
         cp = np.asarray(cloud.class_prob, np.float32)
         p_plants = plants_probability(cp, names, self.plants)
-        # class columns in the map's class order (by name); columns the map does not know are ignored
-        mapped = np.zeros((len(cp), len(self.class_names)), np.float32)
-        for j, n in enumerate(self.class_names):
-            if n in names:
-                mapped[:, j] = cp[:, names.index(n)]
-        return aggregate(world, cloud.density_kg_m2, p_plants, mapped, np.asarray(cloud.in_fov, bool), cloud.stamp_ns,
-                         self.map.voxel_size_m, self.s.p_lo, self.s.p_hi)
+        # class columns in the map's class order (by name); columns the map does not know are ignored.
+        # aggregate picks them for the points with a spectrum only, not an (N, C) copy of the cloud's
+        columns = [names.index(n) if n in names else -1 for n in self.class_names]
+        return aggregate(world, cloud.density_kg_m2, p_plants, cp, np.asarray(cloud.in_fov, bool), cloud.stamp_ns,
+                         self.map.voxel_size_m, self.s.p_lo, self.s.p_hi, class_columns=columns)
 
     def ingest(self, cloud: DensityCloud) -> VoxelDelta:
         """Check, log (durable per policy) and apply one cloud; raises :class:`CloudRejected`."""
@@ -198,15 +196,16 @@ class MapKeeper:
         t = T[:3, 3]
         pts = cloud.points if cloud.frame_id == "lidar" else (world - t) @ T[:3, :3]
         s = self.clearing
-        main, side = self.map.near(t - s.range_m, t + s.range_m)
-        if not len(main) + len(side):
+        (main, side), box = self.map.box_runs(t - s.range_m, t + s.range_m)
+        if main[1] == main[2] and side[1] == side[2]:
             return np.zeros(0, np.int64)
-        code = RangeImage(pts, s).beam_test(self.map.keys_at(main, side), self.map.voxel_size_m, T)
-        n = len(main)
-        stop = code == STOPPED  # counted first: the positions stay valid until see_through removes voxels
-        self.map.stopped_in(main[stop[:n]], side[stop[n:]])
-        through = code == THROUGH
-        gone = self.map.see_through(main[through[:n]], side[through[n:]], s.l_miss, s.l_remove,
+        # the voxels of map.near tested where they lie in the index (RangeImage.box_test: no gathered
+        # keys, no per-voxel codes; most voxels near the sensor learn nothing from a scan)
+        img = RangeImage(pts, s)
+        main_through, main_stop = img.box_test(*main, box, self.map.voxel_size_m, T)
+        side_through, side_stop = img.box_test(*side, box, self.map.voxel_size_m, T)
+        self.map.stopped_in(main_stop, side_stop)  # counted first: the positions stay valid until see_through removes voxels
+        gone = self.map.see_through(main_through, side_through, s.l_miss, s.l_remove,
                                     hit_before_ns=int(cloud.stamp_ns - self.s.clear_after_s * 1e9))
         if len(gone):
             if self.store and self.store.append_evict(gone):

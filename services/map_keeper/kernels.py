@@ -7,11 +7,11 @@ compares each with a plain numpy version on random inputs):
 
 - :func:`fold_delta`: :meth:`VoxelMap.apply`'s update of the voxels' columns with one cloud's delta.
 - :func:`gather_view`: the columns of a :class:`VoxelView` (copies), the most likely class and the
-  summed class scores. The evidence densities stay numpy (their matrix product goes through BLAS,
-  whose summation order a loop does not reproduce).
+  summed class scores; :func:`row_sums`: numpy's ``sum(axis=1)`` (its pairwise order) without its
+  per-row overhead. The evidence densities' matrix product stays numpy (it goes through BLAS, whose
+  summation order a loop does not reproduce).
 - :func:`box_positions`: the entries of a sorted key run whose (j, k) lie in a box, within an i range.
 - :func:`count_stops`, :func:`miss`: free-space clearing's counters and occupancy decrements.
-- :func:`group_sums`: :func:`aggregate`'s per-voxel reductions over points sorted by key.
 """
 from __future__ import annotations
 
@@ -47,11 +47,65 @@ def fold_delta(slot, count, dmax, dsum, logit_obs, class_sum, stamp_ns, clamp, o
         occ[s] = o if o < om else om
 
 
+#: the longest row :func:`_pairwise` sums as numpy does (numpy splits longer ones in halves, recursively)
+PAIRWISE_MAX = 128
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _pairwise(a, lo, n, zero):  # pragma: no cover - compiled
+    """numpy's sum of ``a[lo:lo + n]``, ``n`` ≤ :data:`PAIRWISE_MAX` (its pairwise summation,
+    numpy/_core/src/umath/loops_utils.h.src, in ``a``'s precision from ``zero``): below 8 values one
+    after the other, else in 8 running sums combined as ((0+1)+(2+3))+((4+5)+(6+7)), then the rest.
+    So a row sum is bit-identical to ``sum(axis=1)``."""
+    if n < 8:
+        res = zero
+        for i in range(n):
+            res += a[lo + i]
+        return res
+    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+    i = 8
+    while i < n - (n % 8):
+        r0 += a[lo + i]
+        r1 += a[lo + i + 1]
+        r2 += a[lo + i + 2]
+        r3 += a[lo + i + 3]
+        r4 += a[lo + i + 4]
+        r5 += a[lo + i + 5]
+        r6 += a[lo + i + 6]
+        r7 += a[lo + i + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[lo + i]
+        i += 1
+    return res
+
+
+@njit(cache=True, nogil=True)
+def _row_sums(s, zero):  # pragma: no cover - compiled
+    M, C = s.shape
+    flat = s.reshape(M * C)
+    out = np.empty(M, s.dtype)
+    for n in range(M):
+        out[n] = _pairwise(flat, n * C, C, zero)
+    return out
+
+
+def row_sums(s: np.ndarray) -> np.ndarray:
+    """``s.sum(axis=1)`` of an (M, C) float array, bit for bit (:func:`_pairwise`; numpy's own beyond
+    :data:`PAIRWISE_MAX` columns), without numpy's overhead per row (~20× faster for C = 7)."""
+    s = np.ascontiguousarray(s)
+    if s.shape[1] > PAIRWISE_MAX:
+        return s.sum(axis=1)
+    return _row_sums(s, s.dtype.type(0))
+
+
 @njit(cache=True, nogil=True)
 def gather_view(s, hits, dmax, dmean, logodds, class_score, last_seen, misses, stops, unknown):  # pragma: no cover - compiled
-    """The columns at slots ``s`` (new arrays), the class scores (M, C), their row sums (float32,
-    summed in column order as numpy's ``sum(axis=1)``) and the most likely class (the first
-    maximum; ``unknown`` where the scores sum to 0)."""
+    """The columns at slots ``s`` (new arrays), the class scores (M, C), their row sums (as numpy's
+    ``sum(axis=1)``, C ≤ :data:`PAIRWISE_MAX`) and the most likely class (the first maximum;
+    ``unknown`` where the scores sum to 0)."""
     M, C = s.shape[0], class_score.shape[1]
     h = np.empty(M, hits.dtype)
     dx = np.empty(M, dmax.dtype)
@@ -63,18 +117,19 @@ def gather_view(s, hits, dmax, dmean, logodds, class_score, last_seen, misses, s
     sc = np.empty((M, C), class_score.dtype)
     tot = np.empty(M, np.float32)
     cls = np.empty(M, np.uint8)
+    flat = sc.reshape(M * C)
+    zero = np.float32(0.0)
     for n in range(M):
         q = s[n]
         h[n], dx[n], dm[n], lo[n] = hits[q], dmax[q], dmean[q], logodds[q]
         ls[n], mi[n], st[n] = last_seen[q], misses[q], stops[q]
-        t = np.float32(0.0)
         best, arg = class_score[q, 0], 0
         for j in range(C):
             v = class_score[q, j]
             sc[n, j] = v
-            t += v
             if v > best:
                 best, arg = v, j
+        t = _pairwise(flat, n * C, C, zero)
         tot[n] = t
         cls[n] = arg if t > 0 else unknown
     return h, dx, dm, lo, ls, mi, st, sc, tot, cls

@@ -34,7 +34,15 @@ import numpy as np
 from common.slot_columns import SlotColumns
 from common.sorted_keys import concat_ranges
 from common.voxel_index import BIAS, SortedIndex, key_i, key_j, pack_ijk, row_bounds, unpack_keys
-from services.map_keeper.kernels import box_positions, count_stops, fold_delta, gather_view, miss
+from services.map_keeper.kernels import (
+    PAIRWISE_MAX,
+    box_positions,
+    count_stops,
+    fold_delta,
+    gather_view,
+    miss,
+    row_sums,
+)
 
 UNKNOWN_CLASS = 255
 
@@ -78,14 +86,17 @@ class VoxelDelta:
 
 def aggregate(points_world: np.ndarray, density_kg_m2: np.ndarray, p_plants: np.ndarray, class_prob: np.ndarray,
               has_spectrum: np.ndarray, stamp_ns: int, voxel_size_m: float, p_lo: float = 0.1,
-              p_hi: float = 0.9) -> VoxelDelta:
-    """Group one cloud's points (N, 3) world metres by voxel: one sort and ``reduceat`` per column."""
+              p_hi: float = 0.9, class_columns: list[int] | None = None) -> VoxelDelta:
+    """Group one cloud's points (N, 3) world metres by voxel: one sort and ``reduceat`` per column.
+    ``class_columns``: the delta's class columns are these columns of ``class_prob`` (−1: none, zeros),
+    picked for the points with a spectrum only (the others never enter the class sums); None: all of
+    ``class_prob``'s, in order."""
     ijk = np.floor(np.asarray(points_world, np.float64) / voxel_size_m).astype(np.int64)
     keys = pack_ijk(ijk)
     order = np.argsort(keys)  # any order within a voxel: the reductions are order-free
     ks = keys[order]
+    C = class_prob.shape[1] if class_columns is None else len(class_columns)
     if len(ks) == 0:
-        C = class_prob.shape[1]
         z = np.zeros(0)
         return VoxelDelta(ks, z.astype(np.uint32), z.astype(np.float32), z.astype(np.float32), z.astype(np.uint32),
                           z.astype(np.float32), np.zeros((0, C), np.float32), int(stamp_ns))
@@ -95,7 +106,7 @@ def aggregate(points_world: np.ndarray, density_kg_m2: np.ndarray, p_plants: np.
     sem = np.asarray(has_spectrum, bool)[order]
     # the spectral sums over the points with a spectrum only (typically < 10 % of a scan): a point
     # without one adds exact zeros, so skipping it gives the same sums, in the same order
-    M, C = len(starts), class_prob.shape[1]
+    M = len(starts)
     si = np.flatnonzero(sem)
     n_sem = np.zeros(M, np.uint32)
     psum = np.zeros(M)
@@ -106,7 +117,14 @@ def aggregate(points_world: np.ndarray, density_kg_m2: np.ndarray, p_plants: np.
         g = grp[first]
         n_sem[g] = np.diff(np.append(first, len(si)))
         psum[g] = np.add.reduceat(np.asarray(p_plants, np.float64)[order[si]], first)
-        class_sum[g] = np.add.reduceat(np.asarray(class_prob, np.float32)[order[si]], first, axis=0)
+        rows = np.asarray(class_prob, np.float32)[order[si]]
+        if class_columns is not None:
+            picked = np.zeros((len(rows), C), np.float32)
+            for j, col in enumerate(class_columns):
+                if col >= 0:
+                    picked[:, j] = rows[:, col]
+            rows = picked
+        class_sum[g] = np.add.reduceat(rows, first, axis=0)
     p_obs = np.clip(psum / np.maximum(n_sem, 1), p_lo, p_hi)
     logit_obs = np.where(n_sem > 0, logit(p_obs), 0.0).astype(np.float32)
     return VoxelDelta(keys=ks[starts], count=count, dmax=np.maximum.reduceat(d, starts).astype(np.float32),
@@ -145,7 +163,7 @@ def evidence_density(class_score: np.ndarray, density_kg_m2: np.ndarray,
     s = np.asarray(class_score, np.float64)
     if counted is not None:
         s = s * np.asarray(counted, bool)
-    tot = s.sum(axis=1)
+    tot = row_sums(s)  # s.sum(axis=1), bit for bit
     with np.errstate(invalid="ignore", divide="ignore"):
         out = (s @ np.asarray(density_kg_m2, np.float64)) / tot
     out[tot <= 0] = np.nan
@@ -260,18 +278,23 @@ class VoxelMap:
     def near(self, lo_m: np.ndarray, hi_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Positions (main index, side index) of the voxels whose index lies in the world box
         [lo_m, hi_m] (metres), without merging the side index: O(voxels in the box's i range)."""
+        (main, side), box = self.box_runs(lo_m, hi_m)
+        # SortedIndex.box_positions in one compiled pass per run (no decoded j, k arrays, no mask)
+        return box_positions(*main, *box), box_positions(*side, *box)
+
+    def box_runs(self, lo_m: np.ndarray, hi_m: np.ndarray) -> tuple[tuple[tuple[np.ndarray, int, int], ...],
+                                                                    tuple[int, int, int, int]]:
+        """The world box [lo_m, hi_m] (metres) in the index: ((main keys, a, b), (side keys, a, b)) where
+        each run's keys[a:b] are those in the box's i range, and (j_lo, j_hi, k_lo, k_hi) the box's
+        other two ranges (inclusive): the voxels of :meth:`near` are those of the i ranges inside it."""
         lo = np.floor(np.asarray(lo_m, np.float64) / self.voxel_size_m).astype(np.int64)
         hi = np.floor(np.asarray(hi_m, np.float64) / self.voxel_size_m).astype(np.int64)
-        # SortedIndex.box_positions in one compiled pass per run (no decoded j, k arrays, no mask)
         lo = np.clip(lo, -BIAS, BIAS - 1)
         hi = np.clip(hi, -BIAS, BIAS - 1)
         k_lo, k_hi = row_bounds(lo[0], hi[0])
-        out = []
-        for k in (self.index.main_keys, self.index.side_keys):
-            a = int(np.searchsorted(k, k_lo)[0])
-            b = int(np.searchsorted(k, k_hi, side="right")[0])
-            out.append(box_positions(k, a, b, int(lo[1]), int(hi[1]), int(lo[2]), int(hi[2])))
-        return out[0], out[1]
+        runs = tuple((k, int(np.searchsorted(k, k_lo)[0]), int(np.searchsorted(k, k_hi, side="right")[0]))
+                     for k in (self.index.main_keys, self.index.side_keys))
+        return runs, (int(lo[1]), int(hi[1]), int(lo[2]), int(hi[2]))
 
     def keys_at(self, main_pos: np.ndarray, side_pos: np.ndarray) -> np.ndarray:
         """Keys at positions of :meth:`near` (main first, then side)."""
@@ -435,6 +458,8 @@ class VoxelMap:
         hits, dmax, dmean, lo, seen, misses, stops, score, tot, cls = gather_view(
             np.ascontiguousarray(s), c["hits"], c["dmax"], c["dmean"], c["logodds"], c["class_score"], c["last_seen"],
             c["misses"], c["stops"], UNKNOWN_CLASS)
+        if self.n_classes > PAIRWISE_MAX:  # rows longer than gather_view sums as numpy does (never in practice)
+            tot = score.sum(axis=1, dtype=np.float32)
         d = self.class_density_kg_m2
         return VoxelView(ijk=unpack_keys(keys), hits=hits, density_max_kg_m2=dmax, density_mean_kg_m2=dmean,
                          p_plants=sigmoid(lo).astype(np.float32), class_id=cls, last_seen_ns=seen,
