@@ -31,6 +31,9 @@ def test_fold_delta_is_the_numpy_column_update(seed):
     S, C, M = 5000, 7, 2000
     c = _columns(rng, S, C)
     slot = rng.permutation(S)[:M].astype(np.int32)
+    fresh = rng.random(M) < 0.3  # just handed out: garbage in their rows until zeroed
+    for a in c.values():
+        a[slot[fresh]] = 7 if a.dtype.kind in "iu" else np.nan
     count = rng.integers(1, 40, M).astype(np.uint32)
     dmax = (rng.random(M) * 80).astype(np.float32)
     dsum = (dmax * count * rng.random(M)).astype(np.float32)
@@ -38,6 +41,8 @@ def test_fold_delta_is_the_numpy_column_update(seed):
     class_sum = (rng.random((M, C + 1)) * 5).astype(np.float32)  # one column more than the map: ignored
     stamp = 123_456_789_012
     want = {k: v.copy() for k, v in c.items()}
+    for a in want.values():
+        a[slot[fresh]] = 0
     h_old = want["hits"][slot]
     h_new = h_old + count
     want["dmean"][slot] = (want["dmean"][slot] * h_old.astype(np.float32) + dsum) / h_new.astype(np.float32)
@@ -47,9 +52,9 @@ def test_fold_delta_is_the_numpy_column_update(seed):
     want["class_score"][slot] += class_sum[:, :C]
     want["last_seen"][slot] = stamp
     want["occ"][slot] = np.minimum(want["occ"][slot] + np.float32(OCC_HIT), np.float32(OCC_MAX))
-    kernels.fold_delta(slot, count, dmax, dsum, logit_obs, np.ascontiguousarray(class_sum[:, :C]), np.int64(stamp),
-                       CLAMP, OCC_HIT, OCC_MAX, c["hits"], c["dmean"], c["dmax"], c["logodds"], c["class_score"],
-                       c["last_seen"], c["occ"])
+    kernels.fold_delta(slot, fresh, count, dmax, dsum, logit_obs, np.ascontiguousarray(class_sum[:, :C]),
+                       np.int64(stamp), CLAMP, OCC_HIT, OCC_MAX, c["hits"], c["dmean"], c["dmax"], c["logodds"],
+                       c["class_score"], c["last_seen"], c["occ"], c["misses"], c["stops"])
     for k in want:
         assert want[k].dtype == c[k].dtype and want[k].tobytes() == c[k].tobytes(), k
 
@@ -182,3 +187,24 @@ def test_aggregate_picks_the_class_columns_as_a_mapped_copy_would():
     for f in ("keys", "count", "dmax", "dsum", "n_sem", "logit_obs", "class_sum"):
         assert getattr(got, f).tobytes() == getattr(want, f).tobytes(), f
     assert want.class_sum[:, 1].max() == 0 and want.class_sum.max() > 0
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_lookup_slots_is_the_index_lookup(seed):
+    """Galloping through the runs gives SortedIndex.lookup's slots, for sorted queries (a cloud's
+    keys: clustered, some beyond both ends) and for queries in any order."""
+    from common.voxel_index import SortedIndex
+
+    rng = np.random.default_rng(seed)
+    keys = np.unique(rng.integers(0, 10**7, 200000))
+    side = rng.random(len(keys)) < 0.1
+    ix = SortedIndex(np.int32)
+    ix.set_main(keys[~side], rng.permutation(int((~side).sum())).astype(np.int32))
+    ix.insert(keys[side], rng.integers(0, 10**6, int(side.sum())).astype(np.int32))
+    near = rng.choice(keys, 3000) + rng.integers(-2, 3, 3000)
+    q = np.unique(np.r_[near, rng.integers(-100, 0, 5), rng.integers(10**7, 10**7 + 100, 5), keys[:3], keys[-3:]])
+    found = ix.lookup(q)[0]
+    assert 0 < found.sum() < len(found) and not found[0] and not found[-1]  # some hit, some between, some beyond
+    for queries in (q, rng.permutation(q), q[:1], q[:0]):
+        got = kernels.lookup_slots(ix.runs(), queries, np.int32)
+        assert got.dtype == np.int32 and np.array_equal(got, ix.lookup(queries)[1])

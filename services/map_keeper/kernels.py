@@ -12,6 +12,7 @@ compares each with a plain numpy version on random inputs):
   summation order a loop does not reproduce).
 - :func:`box_positions`: the entries of a sorted key run whose (j, k) lie in a box, within an i range.
 - :func:`count_stops`, :func:`miss`: free-space clearing's counters and occupancy decrements.
+- :func:`lookup_slots`: the slots of a cloud's sorted keys in the index, by galloping search.
 """
 from __future__ import annotations
 
@@ -22,16 +23,27 @@ from common.voxel_index import BIAS, BITS, MASK
 
 
 @njit(cache=True, nogil=True)
-def fold_delta(slot, count, dmax, dsum, logit_obs, class_sum, stamp_ns, clamp, occ_hit, occ_max,
-               hits, dmean, dmx, logodds, class_score, last_seen, occ):  # pragma: no cover - compiled
+def fold_delta(slot, fresh, count, dmax, dsum, logit_obs, class_sum, stamp_ns, clamp, occ_hit, occ_max,
+               hits, dmean, dmx, logodds, class_score, last_seen, occ, misses, stops):  # pragma: no cover - compiled
     """One delta's rows (``count`` … ``class_sum``) into the columns at ``slot`` (unique): hits,
     running mean and max of density, Plants log-odds (clamped to ±``clamp``), class scores, stamp,
-    occupancy (+``occ_hit``, at most ``occ_max``). float32 arithmetic like the numpy columns'."""
+    occupancy (+``occ_hit``, at most ``occ_max``). float32 arithmetic like the numpy columns'. The
+    rows of ``fresh`` slots (just handed out) are zeroed first, every column (``misses``, ``stops`` too)."""
     C = class_score.shape[1]
     lo, hi = np.float32(-clamp), np.float32(clamp)
     oh, om = np.float32(occ_hit), np.float32(occ_max)
     for n in range(slot.shape[0]):
         s = slot[n]
+        if fresh[n]:
+            hits[s] = 0
+            dmean[s] = 0
+            dmx[s] = 0
+            logodds[s] = 0
+            class_score[s, :] = 0
+            last_seen[s] = 0
+            occ[s] = 0
+            misses[s] = 0
+            stops[s] = 0
         h_old = hits[s]
         h_new = np.uint32(h_old + count[n])
         dmean[s] = (dmean[s] * np.float32(h_old) + dsum[n]) / np.float32(h_new)
@@ -45,6 +57,51 @@ def fold_delta(slot, count, dmax, dsum, logit_obs, class_sum, stamp_ns, clamp, o
         last_seen[s] = stamp_ns
         o = occ[s] + oh
         occ[s] = o if o < om else om
+
+
+@njit(cache=True, nogil=True)
+def _find_in_run(keys, slots, queries, out):  # pragma: no cover - compiled
+    """``out[i] = slots[p]`` where ``keys[p] == queries[i]`` (sorted unique ``keys``). Each search
+    starts where the previous one ended and gallops (1, 2, 4, … positions, then bisects), so sorted
+    queries cost O(log gap) each instead of O(log len(keys)); a query below the previous one starts
+    again from 0 (any order is answered right)."""
+    n = keys.shape[0]
+    pos = 0
+    prev = queries[0] if queries.shape[0] else 0
+    for i in range(queries.shape[0]):
+        q = queries[i]
+        if q < prev:
+            pos = 0
+        prev = q
+        if pos < n and keys[pos] < q:
+            lo, hi, step = pos, pos + 1, 1  # keys[lo] < q
+            while hi < n and keys[hi] < q:
+                lo = hi
+                step *= 2
+                hi = lo + step
+            if hi > n:
+                hi = n
+            while hi - lo > 1:  # keys[lo] < q <= keys[hi] (or hi == n)
+                mid = (lo + hi) // 2
+                if keys[mid] < q:
+                    lo = mid
+                else:
+                    hi = mid
+            pos = hi
+        if pos < n and keys[pos] == q:
+            out[i] = slots[pos]
+
+
+def lookup_slots(runs, queries: np.ndarray, slot_dtype: np.dtype) -> np.ndarray:
+    """:meth:`common.voxel_index.SortedIndex.lookup`'s slots (−1 where absent) of ``queries`` in the
+    index ``runs`` ((keys, slots) pairs, a key in at most one), galloping through each run
+    (:func:`_find_in_run`): for a cloud's sorted keys ~3× fewer probes than a binary search each."""
+    out = np.full(len(queries), -1, slot_dtype)
+    q = np.ascontiguousarray(queries, np.int64)
+    for keys, slots in runs:
+        if len(keys) and len(q):
+            _find_in_run(keys, slots, q, out)
+    return out
 
 
 #: the longest row :func:`_pairwise` sums as numpy does (numpy splits longer ones in halves, recursively)

@@ -40,6 +40,7 @@ from services.map_keeper.kernels import (
     count_stops,
     fold_delta,
     gather_view,
+    lookup_slots,
     miss,
     row_sums,
 )
@@ -204,6 +205,9 @@ class VoxelMap:
         specs = {k: (t, ()) for k, t in self.COLUMNS.items()} | {"class_score": (np.float32, (self.n_classes,))}
         self._slots = SlotColumns(specs, capacity, slot_dtype=np.int32)
         self._cols = self._slots.cols  # the same dict for the map's life (growth replaces its arrays)
+        # apply's kernel zeroes a fresh slot's row in exactly these columns
+        assert set(self._cols) == {"hits", "dmax", "dmean", "logodds", "last_seen", "occ", "misses", "stops",
+                                   "class_score"}, "kernels.fold_delta must zero every column"
         self.removals = 0  # removals/evictions that freed slots (_drop)
         self._drops: list[tuple[int, np.ndarray]] = []  # the last few drops: (removals after it, keys removed)
 
@@ -257,10 +261,10 @@ class VoxelMap:
         if len(delta) == 0:
             return np.zeros(0, np.int32)
         u = delta.keys
-        found, slot = self.index.lookup(u)
-        new = ~found
+        slot = lookup_slots(self.index.runs(), u, self.index.slot_dtype)  # index.lookup's answer, galloping
+        new = slot < 0
         if new.any():
-            new_slots = self._slots.take(int(new.sum()), zero=True)  # rows accumulate: zeroed
+            new_slots = self._slots.take(int(new.sum()))  # rows accumulate: fold_delta zeroes them first
             slot[new] = new_slots
             ix = self.index
             ix.insert(u[new], new_slots)
@@ -269,10 +273,10 @@ class VoxelMap:
         c = self._cols
         # one compiled pass over the rows (kernels.fold_delta: the arithmetic of logodds_update and
         # of a gather and scatter per column, in float32): densities are >= 0, new slots start at 0
-        fold_delta(slot, delta.count, delta.dmax, delta.dsum, delta.logit_obs,
+        fold_delta(slot, new, delta.count, delta.dmax, delta.dsum, delta.logit_obs,
                    np.ascontiguousarray(delta.class_sum[:, : self.n_classes]), np.int64(delta.stamp_ns), self.clamp,
                    self.occ_hit, self.occ_max, c["hits"], c["dmean"], c["dmax"], c["logodds"], c["class_score"],
-                   c["last_seen"], c["occ"])
+                   c["last_seen"], c["occ"], c["misses"], c["stops"])
         return slot
 
     def near(self, lo_m: np.ndarray, hi_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
