@@ -208,3 +208,55 @@ def test_lookup_slots_is_the_index_lookup(seed):
     for queries in (q, rng.permutation(q), q[:1], q[:0]):
         got = kernels.lookup_slots(ix.runs(), queries, np.int32)
         assert got.dtype == np.int32 and np.array_equal(got, ix.lookup(queries)[1])
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_delete_positions_is_np_delete(seed):
+    rng = np.random.default_rng(seed)
+    keys = np.unique(rng.integers(0, 10**9, 50000))
+    slots = rng.permutation(len(keys)).astype(np.int32)
+    n = len(keys)
+    for pos in (np.unique(rng.integers(0, n, 3000)), np.array([0, 1, n - 1]), np.arange(n), np.zeros(0, np.int64),
+                np.array([5, 3, 3]), np.array([n + 2])):
+        if len(pos) and pos.max() >= n:
+            with pytest.raises(IndexError):
+                kernels.delete_positions(keys, slots, pos)
+            continue
+        k, s = kernels.delete_positions(keys, slots, pos)
+        assert k.dtype == keys.dtype and s.dtype == slots.dtype
+        assert np.array_equal(k, np.delete(keys, pos)) and np.array_equal(s, np.delete(slots, pos))
+
+
+def test_warm_up_compiles_every_kernel_a_run_calls_with_the_types_it_calls_them_with():
+    """After keeper.warm_up, a run (decoded clouds, clearing, eviction, removals, updates) compiles
+    nothing more: numba's first call costs ~1 s, which must not fall on a cloud."""
+    from common.codec import decode, encode
+    from common.config import PAPER_CLASSES
+    from common.frames import DensityCloud
+    from services.map_keeper import clearing
+    from services.map_keeper.keeper import KeeperSettings, MapKeeper, warm_up
+
+    def signatures() -> dict[str, int]:
+        return {f"{m.__name__}.{n}": len(getattr(m, n).signatures) for m in (kernels, clearing) for n in dir(m)
+                if hasattr(getattr(m, n), "signatures") and n not in ("_bin", "_diamond", "_pairwise", "_seen_through")}
+
+    warm_up(PAPER_CLASSES)
+    before = signatures()
+    assert all(before.values()), before
+    rng = np.random.default_rng(0)
+    k = MapKeeper(KeeperSettings(clear_every=1, clear_after_s=0.0, radius_m=3.0, evict_every_s=0.0), PAPER_CLASSES)
+    names = [c.name for c in PAPER_CLASSES]
+    for seq in range(1, 6):
+        n = 5000
+        pts = (rng.normal(size=(n, 3)) * [3.0, 3.0, 0.4]).astype(np.float32)
+        cp = rng.dirichlet(np.ones(len(names)), n).astype(np.float32)
+        T = np.eye(4)
+        T[0, 3] = 0.3 * seq
+        cloud = DensityCloud(robot="r1", seq=seq, stamp_ns=seq * 100_000_000, frame_id="lidar", points=pts,
+                             density_kg_m2=rng.random(n).astype(np.float32), class_prob=cp, class_names=names,
+                             index=np.zeros(n, np.float32), in_fov=rng.random(n) < 0.2, T_world_lidar=T)
+        k.ingest(decode(encode(cloud), DensityCloud))
+        k.evict(T[:2, 3], cloud.stamp_ns)
+        k.take_changes()
+    assert k.counters.evicted and k.counters.accepted == 5
+    assert signatures() == before

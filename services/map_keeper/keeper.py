@@ -318,3 +318,4 @@ def warm_up(classes: list[ClassSpec]) -> None:
     main, side = keeper.map.near(np.full(3, -1e3), np.full(3, 1e3))  # what a scan's beams may not have met
     keeper.map.stopped_in(main[:1], side[:1])
     keeper.map.see_through(main[:1], side[:1], keeper.s.clear_l_miss, keeper.s.clear_l_remove, hit_before_ns=0)
+    keeper.map.remove(keeper.map.keys_at(main[:1], side[:1]))

@@ -12,7 +12,8 @@ compares each with a plain numpy version on random inputs):
   summation order a loop does not reproduce).
 - :func:`box_positions`: the entries of a sorted key run whose (j, k) lie in a box, within an i range.
 - :func:`count_stops`, :func:`miss`: free-space clearing's counters and occupancy decrements.
-- :func:`lookup_slots`: the slots of a cloud's sorted keys in the index, by galloping search.
+- :func:`lookup_slots`: the slots of a cloud's sorted keys in the index, by galloping search;
+  :func:`delete_positions`: removing voxels from an index run.
 """
 from __future__ import annotations
 
@@ -102,6 +103,35 @@ def lookup_slots(runs, queries: np.ndarray, slot_dtype: np.dtype) -> np.ndarray:
         if len(keys) and len(q):
             _find_in_run(keys, slots, q, out)
     return out
+
+
+@njit(cache=True, nogil=True)
+def _delete_sorted(keys, slots, pos, out_keys, out_slots):  # pragma: no cover - compiled
+    n = 0
+    prev = 0
+    for q in range(pos.shape[0]):
+        p = pos[q]
+        for i in range(prev, p):
+            out_keys[n] = keys[i]
+            out_slots[n] = slots[i]
+            n += 1
+        prev = p + 1
+    for i in range(prev, keys.shape[0]):
+        out_keys[n] = keys[i]
+        out_slots[n] = slots[i]
+        n += 1
+
+
+def delete_positions(keys: np.ndarray, slots: np.ndarray, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.delete(keys, pos), np.delete(slots, pos)`` in one pass over both (no mask, no boolean
+    index); ``pos`` sorted and unique, in range (else numpy's own)."""
+    pos = np.asarray(pos, np.int64)
+    if len(pos) and (pos[0] < 0 or pos[-1] >= len(keys) or (len(pos) > 1 and not (pos[1:] > pos[:-1]).all())):
+        return np.delete(keys, pos), np.delete(slots, pos)
+    out_keys = np.empty(len(keys) - len(pos), keys.dtype)
+    out_slots = np.empty(len(slots) - len(pos), slots.dtype)
+    _delete_sorted(keys, slots, pos, out_keys, out_slots)
+    return out_keys, out_slots
 
 
 #: the longest row :func:`_pairwise` sums as numpy does (numpy splits longer ones in halves, recursively)

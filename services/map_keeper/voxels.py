@@ -38,6 +38,7 @@ from services.map_keeper.kernels import (
     PAIRWISE_MAX,
     box_positions,
     count_stops,
+    delete_positions,
     fold_delta,
     gather_view,
     lookup_slots,
@@ -381,7 +382,11 @@ class VoxelMap:
         self.removals += 1
         self._drops = self._drops[-(self.DROPS_KEPT - 1):] + [(self.removals, removed)]
         self._slots.release(self.index.slots_at(main_pos, side_pos))
-        self.index.delete(main_pos, side_pos)
+        ix = self.index  # SortedIndex.delete, each run in one compiled pass
+        if len(main_pos):
+            ix.main_keys, ix.main_slots = delete_positions(ix.main_keys, ix.main_slots, main_pos)
+        if len(side_pos):
+            ix.side_keys, ix.side_slots = delete_positions(ix.side_keys, ix.side_slots, side_pos)
         return removed
 
     def _far(self, k: np.ndarray, cx: float, cy: float, r: float) -> np.ndarray:
