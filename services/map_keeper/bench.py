@@ -14,6 +14,7 @@ import argparse
 import os
 import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import psutil
@@ -37,6 +38,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--hour-clouds", type=int, default=3600, help="clouds in the simulated hour (0 = skip)")
     p.add_argument("--hour-columns", type=int, default=256, help="columns per cloud in the simulated hour")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--outputs", default=None,
+                   help="instead: the keeper's CPU per cloud on a run's recorded fusion clouds and poses (a tta demo "
+                        "outputs.mcap), fed as deploy/grid_rebuild.py feeds them, no Zenoh")
+    p.add_argument("--passes", type=int, default=3, help="with --outputs: fresh keepers fed the whole run (default 3)")
 
 
 class Drive:
@@ -95,7 +100,57 @@ def _insert_rate(drive: Drive, scans: int, keeper: MapKeeper) -> tuple[float, fl
     return pts_total / t_total, t_total / scans * 1e3
 
 
+def _recorded(outputs: str, passes: int) -> dict:
+    """The map keeper service (decode, ingest, clearing, eviction, MapUpdate) on a run's recorded
+    ``fusion/cloud`` and ``odom/pose`` frames, in recorded order, an update after every cloud, as the
+    offline rebuild does: CPU (``time.process_time``) per cloud, the poses that came before it
+    included. Every pass is a fresh keeper: the minimum per cloud over the passes is what the work
+    costs with the host's other load taken out (this machine is shared); the kernels' warm-up
+    (numba's cache load, once per process) is reported apart."""
+    from common.config import TtaConfig
+    from common.keys import Keys
+    from common.recording import read_recording
+    from common.service import Runner
+    from services.map_keeper.keeper import warm_up
+    from services.map_keeper.node import MapKeeperService
+
+    cfg = TtaConfig()
+    keys = Keys(cfg.robot)
+    pose_key, cloud_key = keys.topic("odom_pose"), keys.topic("fusion_cloud")
+    msgs = [("pose" if m.key == pose_key else "cloud", m.data) for m in read_recording(Path(outputs), [pose_key, cloud_key])]
+    t0 = time.process_time()
+    warm_up(cfg.classes)
+    warm_s = time.process_time() - t0
+    runs = []
+    for _ in range(max(1, passes)):
+        keeper = MapKeeperService(cfg, {"max_lag_ms": 0})
+        r = Runner.offline(keeper)
+        per, pending = [], 0.0
+        for name, data in msgs:
+            r.inbox.push(name, data, 0)
+            t0 = time.process_time()
+            r.drain()
+            dt = time.process_time() - t0
+            if name == "cloud":
+                per.append(pending + dt)
+                pending = 0.0
+            else:
+                pending += dt
+        keeper.close()
+        runs.append(per)
+    a = np.array(runs) * 1e3
+    out = {"outputs": str(outputs), "clouds": int(a.shape[1]), "passes": int(a.shape[0]),
+           "ms_per_cloud_min": float(a.min(axis=0).mean()), "ms_per_cloud_pass_means": a.mean(axis=1).round(2).tolist(),
+           "cpu_s_per_pass_min": float(a.min(axis=0).sum() / 1e3), "warm_up_s": warm_s}
+    print(f"recorded run: {out['clouds']} clouds x {out['passes']} passes: {out['ms_per_cloud_min']:.2f} ms CPU per cloud "
+          f"(per-cloud minimum; pass means {out['ms_per_cloud_pass_means']} ms), warm-up {warm_s:.2f} s once")
+    return out
+
+
 def main(args: argparse.Namespace) -> int:
+    if args.outputs:
+        write_json(args.json, {"recorded": _recorded(args.outputs, args.passes)})
+        return 0
     proc = psutil.Process()
     rss0 = proc.memory_info().rss / 2**20
     drive = Drive(args.columns, args.seed)
