@@ -16,9 +16,10 @@ pose, NaN, > 10 km) are logged once each and counted; the map is untouched by th
 hash-based ``np.unique`` passes. :func:`~services.map_keeper.voxels.aggregate` reduces the spectral
 columns (Plants probability, the (N, C) class probabilities) over the points with a spectrum only,
 the only ones that contribute (the counts and Plants sums are bit-identical to reducing every point,
-the float32 class sums equal to the ulp: numpy's 2-D reduceat sums in a blocked order). The rest of a
-cloud's CPU is the map insert, the checks and the MapUpdate view/encode. Figures:
-docs/benchmarks.md §8.
+the float32 class sums equal to the ulp: numpy's 2-D reduceat sums in a blocked order). The map's
+per-voxel passes (the insert's fold, the view's gather, free-space clearing, index searches and
+removals) are numba kernels (services/map_keeper/kernels.py, clearing.py), warmed in the background
+at setup so that numba's first call does not fall on a cloud. Figures: docs/benchmarks.md §8, §8.1.
 """
 from __future__ import annotations
 
