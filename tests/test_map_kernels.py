@@ -260,3 +260,23 @@ def test_warm_up_compiles_every_kernel_a_run_calls_with_the_types_it_calls_them_
         k.take_changes()
     assert k.counters.evicted and k.counters.accepted == 5
     assert signatures() == before
+
+
+def test_a_delta_whose_rows_disagree_is_refused_before_the_map_changes():
+    """fold_delta reads every row of every column of a delta: one shorter than its keys (a damaged
+    log record) must raise, as numpy's broadcasting did, not read past its end."""
+    from dataclasses import replace
+
+    from services.map_keeper.voxels import VoxelMap, aggregate
+
+    rng = np.random.default_rng(0)
+    m = VoxelMap(0.1, 7)
+    d = aggregate(rng.normal(0, 2, (500, 3)), np.ones(500, np.float32), np.full(500, 0.5), np.ones((500, 7), np.float32),
+                  np.ones(500, bool), 1, 0.1)
+    m.apply(d)
+    before = {k: v.copy() for k, v in m.state().items()}
+    for bad in (replace(d, dsum=d.dsum[:-1]), replace(d, class_sum=d.class_sum[:, :5]), replace(d, count=d.count[:3])):
+        with pytest.raises(ValueError):
+            m.apply(bad)
+        after = m.state()
+        assert all(np.array_equal(before[k], after[k]) for k in before)

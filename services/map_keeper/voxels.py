@@ -262,6 +262,12 @@ class VoxelMap:
         if len(delta) == 0:
             return np.zeros(0, np.int32)
         u = delta.keys
+        class_sum = np.ascontiguousarray(delta.class_sum[:, : self.n_classes])
+        # the kernel reads every row of these: a delta whose rows do not match is refused before any change
+        if class_sum.shape != (len(u), self.n_classes) or any(
+                len(a) != len(u) for a in (delta.count, delta.dmax, delta.dsum, delta.logit_obs)):
+            raise ValueError(f"delta of {len(u)} voxels with rows of other lengths (class sums {delta.class_sum.shape}, "
+                             f"{self.n_classes} classes)")
         slot = lookup_slots(self.index.runs(), u, self.index.slot_dtype)  # index.lookup's answer, galloping
         new = slot < 0
         if new.any():
@@ -274,8 +280,7 @@ class VoxelMap:
         c = self._cols
         # one compiled pass over the rows (kernels.fold_delta: the arithmetic of logodds_update and
         # of a gather and scatter per column, in float32): densities are >= 0, new slots start at 0
-        fold_delta(slot, new, delta.count, delta.dmax, delta.dsum, delta.logit_obs,
-                   np.ascontiguousarray(delta.class_sum[:, : self.n_classes]), np.int64(delta.stamp_ns), self.clamp,
+        fold_delta(slot, new, delta.count, delta.dmax, delta.dsum, delta.logit_obs, class_sum, np.int64(delta.stamp_ns), self.clamp,
                    self.occ_hit, self.occ_max, c["hits"], c["dmean"], c["dmax"], c["logodds"], c["class_score"],
                    c["last_seen"], c["occ"], c["misses"], c["stops"])
         return slot
