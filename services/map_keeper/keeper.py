@@ -19,7 +19,7 @@ from common.geometry import transform_points
 from common.plants import plants_probability
 from common.sorted_keys import find_sorted
 from common.voxel_index import pack_ijk
-from services.map_keeper.clearing import STOPPED, THROUGH, ClearingSettings, RangeImage
+from services.map_keeper.clearing import ClearingSettings, RangeImage
 from services.map_keeper.store import T_DELTA, T_EVICT, MapStore
 from services.map_keeper.voxels import VoxelDelta, VoxelMap, VoxelView, aggregate
 
@@ -157,13 +157,11 @@ class MapKeeper:
         names = list(cloud.class_names)
         cp = np.asarray(cloud.class_prob, np.float32)
         p_plants = plants_probability(cp, names, self.plants)
-        # class columns in the map's class order (by name); columns the map does not know are ignored
-        mapped = np.zeros((len(cp), len(self.class_names)), np.float32)
-        for j, n in enumerate(self.class_names):
-            if n in names:
-                mapped[:, j] = cp[:, names.index(n)]
-        return aggregate(world, cloud.density_kg_m2, p_plants, mapped, np.asarray(cloud.in_fov, bool), cloud.stamp_ns,
-                         self.map.voxel_size_m, self.s.p_lo, self.s.p_hi)
+        # class columns in the map's class order (by name); columns the map does not know are ignored.
+        # aggregate picks them for the points with a spectrum only, not an (N, C) copy of the cloud's
+        columns = [names.index(n) if n in names else -1 for n in self.class_names]
+        return aggregate(world, cloud.density_kg_m2, p_plants, cp, np.asarray(cloud.in_fov, bool), cloud.stamp_ns,
+                         self.map.voxel_size_m, self.s.p_lo, self.s.p_hi, class_columns=columns)
 
     def ingest(self, cloud: DensityCloud) -> VoxelDelta:
         """Check, log (durable per policy) and apply one cloud; raises :class:`CloudRejected`."""
@@ -198,15 +196,16 @@ class MapKeeper:
         t = T[:3, 3]
         pts = cloud.points if cloud.frame_id == "lidar" else (world - t) @ T[:3, :3]
         s = self.clearing
-        main, side = self.map.near(t - s.range_m, t + s.range_m)
-        if not len(main) + len(side):
+        (main, side), box = self.map.box_runs(t - s.range_m, t + s.range_m)
+        if main[1] == main[2] and side[1] == side[2]:
             return np.zeros(0, np.int64)
-        code = RangeImage(pts, s).beam_test(self.map.keys_at(main, side), self.map.voxel_size_m, T)
-        n = len(main)
-        stop = code == STOPPED  # counted first: the positions stay valid until see_through removes voxels
-        self.map.stopped_in(main[stop[:n]], side[stop[n:]])
-        through = code == THROUGH
-        gone = self.map.see_through(main[through[:n]], side[through[n:]], s.l_miss, s.l_remove,
+        # the voxels of map.near tested where they lie in the index (RangeImage.box_test: no gathered
+        # keys, no per-voxel codes; most voxels near the sensor learn nothing from a scan)
+        img = RangeImage(pts, s)
+        main_through, main_stop = img.box_test(*main, box, self.map.voxel_size_m, T)
+        side_through, side_stop = img.box_test(*side, box, self.map.voxel_size_m, T)
+        self.map.stopped_in(main_stop, side_stop)  # counted first: the positions stay valid until see_through removes voxels
+        gone = self.map.see_through(main_through, side_through, s.l_miss, s.l_remove,
                                     hit_before_ns=int(cloud.stamp_ns - self.s.clear_after_s * 1e9))
         if len(gone):
             if self.store and self.store.append_evict(gone):
@@ -292,3 +291,31 @@ class MapKeeper:
         if self.store:
             self.sync()
             self.store.close()
+
+
+def warm_up(classes: list[ClassSpec]) -> None:
+    """Compile (or load from numba's cache) every kernel of the keeper with the types a run calls
+    them with: two small clouds, encoded and decoded as the service receives them (read-only arrays),
+    through a throwaway in-memory keeper (ingest, free-space clearing, eviction, changes). numba's
+    first call in a process costs ~1 s of CPU (its typing context), which would otherwise fall on
+    the first clouds."""
+    from common.codec import decode, encode
+
+    names = [c.name for c in classes]
+    rng = np.random.default_rng(0)
+    keeper = MapKeeper(KeeperSettings(clear_every=2, evict_every_s=0.0), classes)
+    for seq in (1, 2):
+        n = 64
+        pts = (rng.normal(size=(n, 3)) * [4.0, 4.0, 0.5]).astype(np.float32)
+        cp = np.zeros((n, len(names)), np.float32)
+        cp[:, 0] = 1.0
+        cloud = DensityCloud(robot="warm_up", seq=seq, stamp_ns=seq * 100_000_000, frame_id="lidar", points=pts,
+                             density_kg_m2=np.ones(n, np.float32), class_prob=cp, class_names=names,
+                             index=np.zeros(n, np.float32), in_fov=np.arange(n) % 2 == 0, T_world_lidar=np.eye(4))
+        keeper.ingest(decode(encode(cloud), DensityCloud))
+        keeper.evict(np.zeros(2), seq * 100_000_000)
+        keeper.take_changes()
+    main, side = keeper.map.near(np.full(3, -1e3), np.full(3, 1e3))  # what a scan's beams may not have met
+    keeper.map.stopped_in(main[:1], side[:1])
+    keeper.map.see_through(main[:1], side[:1], keeper.s.clear_l_miss, keeper.s.clear_l_remove, hit_before_ns=0)
+    keeper.map.remove(keeper.map.keys_at(main[:1], side[:1]))

@@ -16,12 +16,14 @@ pose, NaN, > 10 km) are logged once each and counted; the map is untouched by th
 hash-based ``np.unique`` passes. :func:`~services.map_keeper.voxels.aggregate` reduces the spectral
 columns (Plants probability, the (N, C) class probabilities) over the points with a spectrum only,
 the only ones that contribute (the counts and Plants sums are bit-identical to reducing every point,
-the float32 class sums equal to the ulp: numpy's 2-D reduceat sums in a blocked order). The rest of a
-cloud's CPU is the map insert, the checks and the MapUpdate view/encode. Figures:
-docs/benchmarks.md §8.
+the float32 class sums equal to the ulp: numpy's 2-D reduceat sums in a blocked order). The map's
+per-voxel passes (the insert's fold, the view's gather, free-space clearing, index searches and
+removals) are numba kernels (services/map_keeper/kernels.py, clearing.py), warmed in the background
+at setup so that numba's first call does not fall on a cloud. Figures: docs/benchmarks.md §8, §8.1.
 """
 from __future__ import annotations
 
+import threading
 from typing import Any
 
 import numpy as np
@@ -32,7 +34,7 @@ from common.frames import DensityCloud, DensityEstimate, Frame, MapUpdate, Pose
 from common.options import settings_from
 from common.service import Input, Output, QueryError, Service
 from common.voxel_index import unpack_keys
-from services.map_keeper.keeper import CloudRejected, KeeperSettings, MapKeeper
+from services.map_keeper.keeper import CloudRejected, KeeperSettings, MapKeeper, warm_up
 from services.map_keeper.options import Options
 from services.map_keeper.voxels import VoxelView
 
@@ -62,6 +64,18 @@ class MapKeeperService(Service):
         self._since_update = 0
 
     def setup(self) -> None:
+        # the compiled kernels in the background (numba's first call costs ~1 s of CPU): neither the
+        # liveliness token nor the first clouds should wait for them (services/map_keeper/kernels.py)
+        classes = self.cfg.classes
+
+        def warm() -> None:
+            try:
+                warm_up(classes)
+                self.log.info("kernel_ready service=%s", self.name)
+            except Exception as e:  # never fatal: the first cloud compiles again and reports
+                self.log.error("kernel_warmup_failed service=%s error=%r", self.name, e)
+
+        threading.Thread(target=warm, name="map-keeper-warmup", daemon=True).start()
         self.keeper = MapKeeper(self.settings, self.cfg.classes, self.data_dir, self.log)
         if not self.data_dir:
             self.log.info("map_memory_only service=%s (no --opt data_dir: nothing persists)", self.name)

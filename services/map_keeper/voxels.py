@@ -33,7 +33,18 @@ import numpy as np
 
 from common.slot_columns import SlotColumns
 from common.sorted_keys import concat_ranges
-from common.voxel_index import BIAS, SortedIndex, key_i, key_j, pack_ijk, unpack_keys
+from common.voxel_index import BIAS, SortedIndex, key_i, key_j, pack_ijk, row_bounds, unpack_keys
+from services.map_keeper.kernels import (
+    PAIRWISE_MAX,
+    box_positions,
+    count_stops,
+    delete_positions,
+    fold_delta,
+    gather_view,
+    lookup_slots,
+    miss,
+    row_sums,
+)
 
 UNKNOWN_CLASS = 255
 
@@ -77,14 +88,17 @@ class VoxelDelta:
 
 def aggregate(points_world: np.ndarray, density_kg_m2: np.ndarray, p_plants: np.ndarray, class_prob: np.ndarray,
               has_spectrum: np.ndarray, stamp_ns: int, voxel_size_m: float, p_lo: float = 0.1,
-              p_hi: float = 0.9) -> VoxelDelta:
-    """Group one cloud's points (N, 3) world metres by voxel: one sort and ``reduceat`` per column."""
+              p_hi: float = 0.9, class_columns: list[int] | None = None) -> VoxelDelta:
+    """Group one cloud's points (N, 3) world metres by voxel: one sort and ``reduceat`` per column.
+    ``class_columns``: the delta's class columns are these columns of ``class_prob`` (−1: none, zeros),
+    picked for the points with a spectrum only (the others never enter the class sums); None: all of
+    ``class_prob``'s, in order."""
     ijk = np.floor(np.asarray(points_world, np.float64) / voxel_size_m).astype(np.int64)
     keys = pack_ijk(ijk)
     order = np.argsort(keys)  # any order within a voxel: the reductions are order-free
     ks = keys[order]
+    C = class_prob.shape[1] if class_columns is None else len(class_columns)
     if len(ks) == 0:
-        C = class_prob.shape[1]
         z = np.zeros(0)
         return VoxelDelta(ks, z.astype(np.uint32), z.astype(np.float32), z.astype(np.float32), z.astype(np.uint32),
                           z.astype(np.float32), np.zeros((0, C), np.float32), int(stamp_ns))
@@ -94,7 +108,7 @@ def aggregate(points_world: np.ndarray, density_kg_m2: np.ndarray, p_plants: np.
     sem = np.asarray(has_spectrum, bool)[order]
     # the spectral sums over the points with a spectrum only (typically < 10 % of a scan): a point
     # without one adds exact zeros, so skipping it gives the same sums, in the same order
-    M, C = len(starts), class_prob.shape[1]
+    M = len(starts)
     si = np.flatnonzero(sem)
     n_sem = np.zeros(M, np.uint32)
     psum = np.zeros(M)
@@ -105,7 +119,14 @@ def aggregate(points_world: np.ndarray, density_kg_m2: np.ndarray, p_plants: np.
         g = grp[first]
         n_sem[g] = np.diff(np.append(first, len(si)))
         psum[g] = np.add.reduceat(np.asarray(p_plants, np.float64)[order[si]], first)
-        class_sum[g] = np.add.reduceat(np.asarray(class_prob, np.float32)[order[si]], first, axis=0)
+        rows = np.asarray(class_prob, np.float32)[order[si]]
+        if class_columns is not None:
+            picked = np.zeros((len(rows), C), np.float32)
+            for j, col in enumerate(class_columns):
+                if col >= 0:
+                    picked[:, j] = rows[:, col]
+            rows = picked
+        class_sum[g] = np.add.reduceat(rows, first, axis=0)
     p_obs = np.clip(psum / np.maximum(n_sem, 1), p_lo, p_hi)
     logit_obs = np.where(n_sem > 0, logit(p_obs), 0.0).astype(np.float32)
     return VoxelDelta(keys=ks[starts], count=count, dmax=np.maximum.reduceat(d, starts).astype(np.float32),
@@ -144,7 +165,7 @@ def evidence_density(class_score: np.ndarray, density_kg_m2: np.ndarray,
     s = np.asarray(class_score, np.float64)
     if counted is not None:
         s = s * np.asarray(counted, bool)
-    tot = s.sum(axis=1)
+    tot = row_sums(s)  # s.sum(axis=1), bit for bit
     with np.errstate(invalid="ignore", divide="ignore"):
         out = (s @ np.asarray(density_kg_m2, np.float64)) / tot
     out[tot <= 0] = np.nan
@@ -185,6 +206,9 @@ class VoxelMap:
         specs = {k: (t, ()) for k, t in self.COLUMNS.items()} | {"class_score": (np.float32, (self.n_classes,))}
         self._slots = SlotColumns(specs, capacity, slot_dtype=np.int32)
         self._cols = self._slots.cols  # the same dict for the map's life (growth replaces its arrays)
+        # apply's kernel zeroes a fresh slot's row in exactly these columns
+        assert set(self._cols) == {"hits", "dmax", "dmean", "logodds", "last_seen", "occ", "misses", "stops",
+                                   "class_score"}, "kernels.fold_delta must zero every column"
         self.removals = 0  # removals/evictions that freed slots (_drop)
         self._drops: list[tuple[int, np.ndarray]] = []  # the last few drops: (removals after it, keys removed)
 
@@ -238,33 +262,49 @@ class VoxelMap:
         if len(delta) == 0:
             return np.zeros(0, np.int32)
         u = delta.keys
-        found, slot = self.index.lookup(u)
-        new = ~found
+        class_sum = np.ascontiguousarray(delta.class_sum[:, : self.n_classes])
+        # the kernel reads every row of these: a delta whose rows do not match is refused before any change
+        if class_sum.shape != (len(u), self.n_classes) or any(
+                len(a) != len(u) for a in (delta.count, delta.dmax, delta.dsum, delta.logit_obs)):
+            raise ValueError(f"delta of {len(u)} voxels with rows of other lengths (class sums {delta.class_sum.shape}, "
+                             f"{self.n_classes} classes)")
+        slot = lookup_slots(self.index.runs(), u, self.index.slot_dtype)  # index.lookup's answer, galloping
+        new = slot < 0
         if new.any():
-            new_slots = self._slots.take(int(new.sum()), zero=True)  # rows accumulate: zeroed
+            new_slots = self._slots.take(int(new.sum()))  # rows accumulate: fold_delta zeroes them first
             slot[new] = new_slots
             ix = self.index
             ix.insert(u[new], new_slots)
             if len(ix.side_keys) > max(self.BUFFER_MIN, len(ix.main_keys) // 8):
                 ix.merge()
         c = self._cols
-        h_old = c["hits"][slot]
-        h_new = h_old + delta.count
-        c["dmean"][slot] = (c["dmean"][slot] * h_old.astype(np.float32) + delta.dsum) / h_new.astype(np.float32)
-        c["dmax"][slot] = np.maximum(c["dmax"][slot], delta.dmax)  # densities are >= 0, new slots start at 0
-        c["hits"][slot] = h_new
-        c["logodds"][slot] = logodds_update(c["logodds"][slot], delta.logit_obs, self.clamp)
-        c["class_score"][slot] += delta.class_sum[:, : self.n_classes]
-        c["last_seen"][slot] = delta.stamp_ns
-        c["occ"][slot] = np.minimum(c["occ"][slot] + np.float32(self.occ_hit), np.float32(self.occ_max))
+        # one compiled pass over the rows (kernels.fold_delta: the arithmetic of logodds_update and
+        # of a gather and scatter per column, in float32): densities are >= 0, new slots start at 0
+        fold_delta(slot, new, delta.count, delta.dmax, delta.dsum, delta.logit_obs, class_sum, np.int64(delta.stamp_ns), self.clamp,
+                   self.occ_hit, self.occ_max, c["hits"], c["dmean"], c["dmax"], c["logodds"], c["class_score"],
+                   c["last_seen"], c["occ"], c["misses"], c["stops"])
         return slot
 
     def near(self, lo_m: np.ndarray, hi_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Positions (main index, side index) of the voxels whose index lies in the world box
         [lo_m, hi_m] (metres), without merging the side index: O(voxels in the box's i range)."""
+        (main, side), box = self.box_runs(lo_m, hi_m)
+        # SortedIndex.box_positions in one compiled pass per run (no decoded j, k arrays, no mask)
+        return box_positions(*main, *box), box_positions(*side, *box)
+
+    def box_runs(self, lo_m: np.ndarray, hi_m: np.ndarray) -> tuple[tuple[tuple[np.ndarray, int, int], ...],
+                                                                    tuple[int, int, int, int]]:
+        """The world box [lo_m, hi_m] (metres) in the index: ((main keys, a, b), (side keys, a, b)) where
+        each run's keys[a:b] are those in the box's i range, and (j_lo, j_hi, k_lo, k_hi) the box's
+        other two ranges (inclusive): the voxels of :meth:`near` are those of the i ranges inside it."""
         lo = np.floor(np.asarray(lo_m, np.float64) / self.voxel_size_m).astype(np.int64)
         hi = np.floor(np.asarray(hi_m, np.float64) / self.voxel_size_m).astype(np.int64)
-        return self.index.box_positions(lo, hi)
+        lo = np.clip(lo, -BIAS, BIAS - 1)
+        hi = np.clip(hi, -BIAS, BIAS - 1)
+        k_lo, k_hi = row_bounds(lo[0], hi[0])
+        runs = tuple((k, int(np.searchsorted(k, k_lo)[0]), int(np.searchsorted(k, k_hi, side="right")[0]))
+                     for k in (self.index.main_keys, self.index.side_keys))
+        return runs, (int(lo[1]), int(hi[1]), int(lo[2]), int(hi[2]))
 
     def keys_at(self, main_pos: np.ndarray, side_pos: np.ndarray) -> np.ndarray:
         """Keys at positions of :meth:`near` (main first, then side)."""
@@ -279,12 +319,8 @@ class VoxelMap:
         slots = self.index.slots_at(main_pos, side_pos)
         if not len(slots):
             return np.zeros(0, np.int64)
-        occ = c["occ"][slots] - np.float32(l_miss)
-        c["occ"][slots] = occ
-        c["misses"][slots] += 1
-        gone = occ <= l_remove
-        if hit_before_ns is not None:
-            gone &= c["last_seen"][slots] < hit_before_ns
+        gone = miss(slots, c["occ"], c["misses"], c["last_seen"], float(l_miss), float(l_remove),
+                    np.int64(0 if hit_before_ns is None else hit_before_ns), hit_before_ns is not None)
         if gone.any():
             # the bottom voxel of a column (nothing below it within BOTTOM_DEPTH voxels) and the
             # GROUND_KEEP voxels right above it are kept: the ground (a layer a voxel or two thick
@@ -309,7 +345,7 @@ class VoxelMap:
         (:meth:`services.map_keeper.clearing.RangeImage.beam_test`): ``stops`` + 1."""
         slots = self.index.slots_at(main_pos, side_pos)
         if len(slots):
-            self._cols["stops"][slots] += 1
+            count_stops(slots, self._cols["stops"])
 
     def remove(self, keys: np.ndarray) -> np.ndarray:
         """Remove ``keys`` (those present); returns the keys removed."""
@@ -351,7 +387,11 @@ class VoxelMap:
         self.removals += 1
         self._drops = self._drops[-(self.DROPS_KEPT - 1):] + [(self.removals, removed)]
         self._slots.release(self.index.slots_at(main_pos, side_pos))
-        self.index.delete(main_pos, side_pos)
+        ix = self.index  # SortedIndex.delete, each run in one compiled pass
+        if len(main_pos):
+            ix.main_keys, ix.main_slots = delete_positions(ix.main_keys, ix.main_slots, main_pos)
+        if len(side_pos):
+            ix.side_keys, ix.side_slots = delete_positions(ix.side_keys, ix.side_slots, side_pos)
         return removed
 
     def _far(self, k: np.ndarray, cx: float, cy: float, r: float) -> np.ndarray:
@@ -428,15 +468,18 @@ class VoxelMap:
     def _view(self, keys: np.ndarray, s: np.ndarray) -> VoxelView:
         """The voxels of ``keys`` (sorted) held in slots ``s``."""
         c = self._cols
-        score = c["class_score"][s]
-        cls = np.where(score.sum(axis=1) > 0, np.argmax(score, axis=1), UNKNOWN_CLASS).astype(np.uint8)
+        # one compiled gather of every column (kernels.gather_view), the class argmax and score sums with it
+        hits, dmax, dmean, lo, seen, misses, stops, score, tot, cls = gather_view(
+            np.ascontiguousarray(s), c["hits"], c["dmax"], c["dmean"], c["logodds"], c["class_score"], c["last_seen"],
+            c["misses"], c["stops"], UNKNOWN_CLASS)
+        if self.n_classes > PAIRWISE_MAX:  # rows longer than gather_view sums as numpy does (never in practice)
+            tot = score.sum(axis=1, dtype=np.float32)
         d = self.class_density_kg_m2
-        return VoxelView(ijk=unpack_keys(keys), hits=c["hits"][s].copy(), density_max_kg_m2=c["dmax"][s].copy(),
-                         density_mean_kg_m2=c["dmean"][s].copy(), p_plants=sigmoid(c["logodds"][s]).astype(np.float32),
-                         class_id=cls, last_seen_ns=c["last_seen"][s].copy(), density_kg_m2=evidence_density(score, d),
+        return VoxelView(ijk=unpack_keys(keys), hits=hits, density_max_kg_m2=dmax, density_mean_kg_m2=dmean,
+                         p_plants=sigmoid(lo).astype(np.float32), class_id=cls, last_seen_ns=seen,
+                         density_kg_m2=evidence_density(score, d),
                          density_raised_kg_m2=evidence_density(score, d, ~self.class_is_surface),
-                         spectral_points=score.sum(axis=1, dtype=np.float32), beam_through=c["misses"][s].copy(),
-                         beam_stopped=c["stops"][s].copy())
+                         spectral_points=tot, beam_through=misses, beam_stopped=stops)
 
     # snapshot ---------------------------------------------------------------------------------
     def state(self) -> dict[str, np.ndarray]:
