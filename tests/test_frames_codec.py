@@ -356,3 +356,22 @@ def test_big_arrays_encode_byte_for_byte_as_msgpack_packb():
         payload = encode(frame)
         assert repack(raw_body(frame)) == payload
         assert_same(decode(payload, type(frame)), frame)
+
+
+def test_check_rigid_accepts_rotations_and_refuses_what_is_not_one():
+    from pydantic_core import PydanticCustomError
+
+    from common.arrays import check_rigid
+
+    c, s = np.cos(0.3), np.sin(0.3)
+    T = np.array([[c, -s, 0, 1.0], [s, c, 0, 2.0], [0, 0, 1, 3.0], [0, 0, 0, 1]])
+    check_rigid(T)
+    check_rigid(np.stack([T, np.eye(4)]))
+    for bad, what in ((np.diag([1.0, 1.0, -1.0, 1.0]), "not a rotation"),       # a reflection
+                      (np.diag([1.0, 1.001, 1.0, 1.0]), "not a rotation"),      # a scale
+                      (T + np.diag([0, 0, 0, 1e-3]), "last row"),
+                      (np.where(np.eye(4) == 1, np.nan, 0.0), "last row")):
+        with pytest.raises(PydanticCustomError, match=what):
+            check_rigid(bad)
+    with pytest.raises(PydanticCustomError, match="transform 1: rotation"):
+        check_rigid(np.stack([T, np.diag([-1.0, 1.0, 1.0, 1.0])]))
