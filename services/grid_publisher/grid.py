@@ -37,10 +37,10 @@ from services.grid_publisher.ground_band import (
     TILE_KEY,
     band_floor,
     band_of_sorted,
-    multiset_update,
     tile_bands,
 )
 from services.grid_publisher.ground_refit import GroundRefit
+from services.grid_publisher.kernels import multiset_update_many
 from services.grid_publisher.layers import GROUND_LAYERS, WorldLayers, empty_layers, terrain_layers
 from services.grid_publisher.voxel_store import VoxelStore
 
@@ -575,12 +575,15 @@ class GridBuilder:
         cap = max(band_floor(self.store.voxel_size_m), self.s.max_ground_tol_m)
         return -cap, cap + self.s.local_ground_m
 
-    def _set_band(self, t: int, near: tuple[np.ndarray, ...], moved: dict[int, tuple[float, float]] | None) -> None:
-        """Tile ``t``'s near-ground multiset becomes ``near`` and its band follows; a band that moved
-        is recorded in ``moved`` (unless None)."""
+    def _set_band(self, t: int, near: tuple[np.ndarray, ...], moved: dict[int, tuple[float, float]] | None,
+                  band: float | None = None) -> None:
+        """Tile ``t``'s near-ground multiset becomes ``near`` and its band (``band`` when already
+        known) follows; a band that moved is recorded in ``moved`` (unless None)."""
         self._near[t] = near
         floor = band_floor(self.store.voxel_size_m)
-        b_new, b_old = band_of_sorted(near[0], self.store.voxel_size_m, self.s.max_ground_tol_m), self._band.get(t, floor)
+        if band is None:
+            band = band_of_sorted(near[0], self.store.voxel_size_m, self.s.max_ground_tol_m)
+        b_new, b_old = band, self._band.get(t, floor)
         if moved is not None and b_new != b_old:
             moved[t] = (min(b_new, b_old), max(b_new, b_old))
         self._band[t] = b_new
@@ -608,15 +611,16 @@ class GridBuilder:
         order = sel[np.argsort(tk[sel], kind="stable")]
         ks = tk[order]
         starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
-        ends = np.r_[starts[1:], len(ks)]
-        for a, b in zip(starts, ends, strict=True):  # one merge per tile, not per voxel
-            t = int(ks[a])
-            o = order[a:b]
-            got = multiset_update(self._near[t], h[o], MR[o], MC[o], mkey[o], msign[o])
-            if got is None:  # an ambiguous removal: fetch the tile's pairs again
+        tiles = ks[starts].tolist()
+        # every tile's merge and band in one compiled call (kernels.multiset_update_many)
+        floor = band_floor(vs)
+        got, bands = multiset_update_many([self._near[t] for t in tiles], h[order], MR[order], MC[order], mkey[order],
+                                          msign[order], np.r_[starts, len(ks)], floor, max(floor, self.s.max_ground_tol_m))
+        for t, g, b in zip(tiles, got, bands.tolist(), strict=True):
+            if g is None:  # an ambiguous removal: fetch the tile's pairs again
                 refetch.add(t)
                 continue
-            self._set_band(t, got, moved)
+            self._set_band(t, g, moved, b)
 
     def _refetch_bands(self, refetch: set[int], full: set[int], moved: dict[int, tuple[float, float]]) -> None:
         """The near-ground multisets of the tiles ``refetch`` from their pairs, and their bands (a

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
 
 import numpy as np
@@ -48,6 +49,7 @@ from common.service import Input, Output, QueryError, Service
 from services.grid_publisher.footprint import FootprintTrail
 from services.grid_publisher.grid import GridBuilder, GridSettings
 from services.grid_publisher.ground import GroundSettings
+from services.grid_publisher.kernels import warm_up
 from services.grid_publisher.layers import LAYERS, fill_value
 from services.grid_publisher.options import Options
 
@@ -181,6 +183,15 @@ class GridPublisher(Service):
         return now >= self._tat - 1.0 / self.max_hz
 
     def setup(self) -> None:
+        # the compiled per-tile loops in the background (numba's first call costs ~0.7 s of CPU even
+        # from its cache): the first map update should not pay for them
+        def warm() -> None:
+            try:
+                warm_up()
+            except Exception as e:  # never fatal: the first build compiles again and reports
+                self.log.error("kernel_warmup_failed service=%s error=%r", self.name, e)
+
+        threading.Thread(target=warm, name="grid-warmup", daemon=True).start()
         # a (re)started publisher loads the keeper's whole map first: it would otherwise only ever
         # know the voxels that change from now on
         self._resync("start")
