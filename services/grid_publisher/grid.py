@@ -389,7 +389,9 @@ class GridBuilder:
         r, c = flat // W, flat % W
         r = np.clip(np.concatenate([r, r - 1, r + 1, r, r]), 1, H - 2)
         c = np.clip(np.concatenate([c, c, c, c - 1, c + 1]), 1, W - 2)
-        cells = np.unique(r * W + c)
+        mark = np.zeros(H * W, bool)  # the sorted unique cells, without np.unique's sort
+        mark[r * W + c] = True
+        cells = np.flatnonzero(mark)
         r, c = cells // W, cells % W
         g = a["ground_z"]
         ring = np.stack([g[r - 1, c - 1], g[r - 1, c], g[r - 1, c + 1], g[r, c - 1], g[r, c], g[r, c + 1],

@@ -38,68 +38,50 @@ def _band_of_sorted(hs, n, floor, cap):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def _multiset_update_many(oh, oR, oC, oK, ooff, nh, nR, nC, nK, nsign, noff, floor, cap,
-                          out_h, out_R, out_C, out_K, out_off, ok, band):  # pragma: no cover - compiled
-    nt = len(ooff) - 1
-    w = 0
-    for t in range(nt):
-        out_off[t] = w
-        a0, a1 = ooff[t], ooff[t + 1]
-        b0, b1 = noff[t], noff[t + 1]
-        # the additions in stable height order, merged after equal old heights
-        na = 0
-        for q in range(b0, b1):
-            if nsign[q] > 0:
-                na += 1
-        add = np.empty(na, np.int64)
-        k = 0
-        for q in range(b0, b1):
-            if nsign[q] > 0:
-                add[k] = q
-                k += 1
-        if na > 1:
-            add = add[np.argsort(nh[add], kind="mergesort")]
-        i, k, s = a0, 0, w
-        while i < a1 or k < na:
-            if k >= na or (i < a1 and oh[i] <= nh[add[k]]):
-                out_h[s], out_R[s], out_C[s], out_K[s] = oh[i], oR[i], oC[i], oK[i]
-                i += 1
-            else:
-                q = add[k]
-                out_h[s], out_R[s], out_C[s], out_K[s] = nh[q], nR[q], nC[q], nK[q]
-                k += 1
-            s += 1
-        m = s - w
-        # the removals: each the first pair of its height, all different, and matching (else ambiguous)
-        nr = (b1 - b0) - na
-        good = True
-        if nr:
-            hs = out_h[w:s]
-            kill = np.zeros(m, np.bool_)
-            for q in range(b0, b1):
-                if nsign[q] < 0:
-                    p = np.searchsorted(hs, nh[q], "left")
-                    if p >= m or kill[p]:
-                        good = False
-                        break
-                    if hs[p] != nh[q] or out_K[w + p] != nK[q] or out_R[w + p] != nR[q] or out_C[w + p] != nC[q]:
-                        good = False
-                        break
-                    kill[p] = True
-            if good:
-                s2 = w
-                for p in range(m):
-                    if not kill[p]:
-                        out_h[s2], out_R[s2], out_C[s2], out_K[s2] = out_h[w + p], out_R[w + p], out_C[w + p], out_K[w + p]
-                        s2 += 1
-                m = s2 - w
-        ok[t] = good
-        if good:
-            band[t] = _band_of_sorted(out_h[w:w + m], m, floor, cap)
-            w += m
+def _multiset_update(oh, oR, oC, oK, nh, nR, nC, nK, nsign, floor, cap):  # pragma: no cover - compiled
+    """One tile: (ok, band, h, R, C, K) — ground_band.multiset_update and band_of_sorted."""
+    a1, nb = len(oh), len(nh)
+    # the additions in stable height order, merged after equal old heights
+    na = 0
+    for q in range(nb):
+        if nsign[q] > 0:
+            na += 1
+    add = np.empty(na, np.int64)
+    k = 0
+    for q in range(nb):
+        if nsign[q] > 0:
+            add[k] = q
+            k += 1
+    if na > 1:
+        add = add[np.argsort(nh[add], kind="mergesort")]
+    m = a1 + na
+    h, R, C, K = np.empty(m), np.empty(m, np.int64), np.empty(m, np.int64), np.empty(m, np.int64)
+    i, k, s = 0, 0, 0
+    while i < a1 or k < na:
+        if k >= na or (i < a1 and oh[i] <= nh[add[k]]):
+            h[s], R[s], C[s], K[s] = oh[i], oR[i], oC[i], oK[i]
+            i += 1
         else:
-            band[t] = floor
-    out_off[nt] = w
+            q = add[k]
+            h[s], R[s], C[s], K[s] = nh[q], nR[q], nC[q], nK[q]
+            k += 1
+        s += 1
+    # the removals: each the first pair of its height, all different, and matching (else ambiguous)
+    if nb > na:
+        kill = np.zeros(m, np.bool_)
+        for q in range(nb):
+            if nsign[q] < 0:
+                p = np.searchsorted(h, nh[q], "left")
+                if p >= m or kill[p] or h[p] != nh[q] or K[p] != nK[q] or R[p] != nR[q] or C[p] != nC[q]:
+                    return False, floor, h[:0], R[:0], C[:0], K[:0]
+                kill[p] = True
+        s = 0
+        for p in range(m):
+            if not kill[p]:
+                h[s], R[s], C[s], K[s] = h[p], R[p], C[p], K[p]
+                s += 1
+        h, R, C, K = h[:s].copy(), R[:s].copy(), C[:s].copy(), K[:s].copy()
+    return True, _band_of_sorted(h, len(h), floor, cap), h, R, C, K
 
 
 def multiset_update_many(old: list[tuple[np.ndarray, ...]], h: np.ndarray, R: np.ndarray, C: np.ndarray,
@@ -109,29 +91,20 @@ def multiset_update_many(old: list[tuple[np.ndarray, ...]], h: np.ndarray, R: np
     pairs ``offsets[q]:offsets[q + 1]`` of (h, R, C, key, sign) added (+1) and removed (−1), as
     :func:`~services.grid_publisher.ground_band.multiset_update` (None where it is ambiguous), and
     its band (:func:`~services.grid_publisher.ground_band.band_of_sorted` with ``floor`` and ``cap``;
-    ``floor`` where ambiguous). Returns (multisets, bands)."""
-    nt = len(old)
-    lens = np.fromiter((len(o[0]) for o in old), np.int64, nt)
-    ooff = np.zeros(nt + 1, np.int64)
-    np.cumsum(lens, out=ooff[1:])
-    cat = [np.concatenate([o[c] for o in old]) if nt else np.zeros(0) for c in range(4)]
-    oh = np.ascontiguousarray(cat[0], np.float64)
-    oR, oC, oK = (np.ascontiguousarray(a, np.int64) for a in cat[1:])
-    size = len(oh) + int((sign > 0).sum())
-    out_h, out_R, out_C, out_K = np.empty(size), np.empty(size, np.int64), np.empty(size, np.int64), np.empty(size, np.int64)
-    out_off = np.empty(nt + 1, np.int64)
-    ok, band = np.empty(nt, np.bool_), np.empty(nt)
-    _multiset_update_many(oh, oR, oC, oK, ooff, np.ascontiguousarray(h, np.float64), np.ascontiguousarray(R, np.int64),
-                          np.ascontiguousarray(C, np.int64), np.ascontiguousarray(key, np.int64),
-                          np.ascontiguousarray(sign, np.int64), np.asarray(offsets, np.int64), float(floor), float(cap),
-                          out_h, out_R, out_C, out_K, out_off, ok, band)
+    ``floor`` where ambiguous). Returns (multisets, bands). One compiled call per tile, on the tile's
+    own arrays: a merge over all tiles' arrays concatenated streamed ~5 MB through memory per build
+    and cost more than the numpy calls it saved."""
+    h, R, C = np.asarray(h, np.float64), np.asarray(R, np.int64), np.asarray(C, np.int64)
+    key, sign = np.asarray(key, np.int64), np.asarray(sign, np.int64)
+    floor, cap = float(floor), float(cap)
     res: list[tuple[np.ndarray, ...] | None] = []
-    for q in range(nt):
-        if ok[q]:
-            a, b = out_off[q], out_off[q + 1]
-            res.append((out_h[a:b].copy(), out_R[a:b].copy(), out_C[a:b].copy(), out_K[a:b].copy()))
-        else:
-            res.append(None)
+    band = np.empty(len(old))
+    off = np.asarray(offsets).tolist()
+    for q, o in enumerate(old):
+        a, b = off[q], off[q + 1]
+        ok, band[q], *got = _multiset_update(o[0], o[1], o[2], o[3], h[a:b], R[a:b], C[a:b], key[a:b], sign[a:b],
+                                             floor, cap)
+        res.append(tuple(got) if ok else None)
     return res, band
 
 
