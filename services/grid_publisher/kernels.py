@@ -3,7 +3,8 @@ tiles a MapUpdate touched, where the numpy versions paid a dozen small calls per
 
 - :func:`multiset_update_many`: :func:`~services.grid_publisher.ground_band.multiset_update` and
   :func:`~services.grid_publisher.ground_band.band_of_sorted` for many tiles at once (tests check
-  them equal on random and tie-heavy cases, tests/test_grid_kernels.py).
+  them equal on random and tie-heavy cases, tests/test_grid_kernels.py);
+- :func:`scatter_min` / :func:`scatter_max`: ``np.minimum.at`` / ``np.maximum.at``.
 """
 from __future__ import annotations
 
@@ -108,6 +109,35 @@ def multiset_update_many(old: list[tuple[np.ndarray, ...]], h: np.ndarray, R: np
     return res, band
 
 
+@njit(cache=True, nogil=True)
+def _scatter_min(out, idx, vals):  # pragma: no cover - compiled
+    for q in range(len(idx)):
+        c, x = idx[q], vals[q]
+        a = out[c]
+        if not np.isnan(a) and (np.isnan(x) or x < a):
+            out[c] = x
+
+
+@njit(cache=True, nogil=True)
+def _scatter_max(out, idx, vals):  # pragma: no cover - compiled
+    for q in range(len(idx)):
+        c, x = idx[q], vals[q]
+        a = out[c]
+        if not np.isnan(a) and (np.isnan(x) or x > a):
+            out[c] = x
+
+
+def scatter_min(out: np.ndarray, idx: np.ndarray, vals: np.ndarray) -> None:
+    """``np.minimum.at(out, idx, vals)`` (NaN propagates; ``vals`` cast to ``out``'s dtype), compiled:
+    numpy's ufunc.at cost ~1 ms per call on a build's ~10⁵ pairs."""
+    _scatter_min(out, np.asarray(idx, np.int64), np.asarray(vals, out.dtype))
+
+
+def scatter_max(out: np.ndarray, idx: np.ndarray, vals: np.ndarray) -> None:
+    """``np.maximum.at(out, idx, vals)`` (as :func:`scatter_min`)."""
+    _scatter_max(out, np.asarray(idx, np.int64), np.asarray(vals, out.dtype))
+
+
 def warm_up() -> None:
     """Compile (or load from numba's cache) the kernels with the types the builder calls them with."""
     e = np.zeros(0)
@@ -116,3 +146,6 @@ def warm_up() -> None:
                          np.array([1, 0]), np.array([1, 0]), np.array([1, 0]), np.array([1, -1]),
                          np.array([0, 2]), 0.1, 0.3)
     multiset_update_many([(e, ei, ei, ei)], e, ei, ei, ei, ei, np.array([0, 0]), 0.1, 0.3)
+    for dt in (np.float64, np.float32):
+        scatter_min(np.zeros(1, dt), np.zeros(1, np.int64), np.zeros(1, dt))
+        scatter_max(np.zeros(1, dt), np.zeros(1, np.int64), np.zeros(1, dt))
