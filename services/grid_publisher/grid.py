@@ -453,6 +453,9 @@ class GridBuilder:
         fw = world.flat_index(R, C)
         want[fw[fw >= 0]] = True
         cells = np.flatnonzero(want)
+        if not len(cells):
+            z = np.zeros(0, np.int64)
+            return z, z, z, z, z
         H, W = world.shape
         one = abs(self.store.voxel_size_m - self.s.resolution_m) < 1e-12  # one voxel column per cell and back
         idx = self._column_voxels(self._voxel_cols_of_cells(world.r0 + cells // W, world.c0 + cells % W), unique=one)
@@ -498,16 +501,22 @@ class GridBuilder:
         keep = self._in_active(DR, DC)
         R, C = [DR[keep]], [DC[keep]]
         self._forget_inactive_bands()
-        if self.s.ground_tol_m is None:  # adaptive bands: further cells whose voxels a moved band passed
-            for r, c in self._update_bands(full, mijk):
+        adaptive = self.s.ground_tol_m is None
+        refetch = self._to_refetch(full) if adaptive else set()
+        if full:
+            FR, FC = self._tile_cells(np.array(sorted(full), np.int64))
+            R.append(FR)
+            C.append(FC)
+        # one fetch of the pairs of the touched cells, of the full tiles and of the tiles whose
+        # near-ground pairs are fetched again (both uses read it: they overlap by the full tiles)
+        XR, XC = self._tile_cells(np.array(sorted(refetch - full), np.int64))
+        pre = self._pairs_of_cells(np.concatenate(R + [XR]), np.concatenate(C + [XC]))
+        if adaptive:  # adaptive bands: further cells whose voxels a moved band passed
+            for r, c in self._update_bands(full, mijk, refetch, pre):
                 R.append(r)
                 C.append(c)
         self._rebuild_bands = False
-        if full:
-            FR, FC = self._tile_cells(np.array(sorted(full), np.int64))
-            R.insert(1, FR)
-            C.insert(1, FC)
-        self._recompute_cells(np.concatenate(R), np.concatenate(C), len(full))
+        self._recompute_cells(np.concatenate(R), np.concatenate(C), len(full), pre)
 
     def _reset_world(self) -> None:
         """Forget the world-lattice layers, the active tiles and the bands: the next build recomputes all."""
@@ -552,18 +561,26 @@ class GridBuilder:
             for t in np.setdiff1d(known, self._active_keys(known), assume_unique=True).tolist():
                 del self._near[t]
 
-    def _update_bands(self, full: set[int], mijk: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    def _to_refetch(self, full: set[int]) -> set[int]:
+        """The tiles whose near-ground multisets are fetched again: new, fully recomputed ones and
+        active ones without one."""
+        return set(full) | set(self._active_keys(np.array(sorted(set(self._all_active()) - set(self._near)),
+                                                          np.int64)).tolist())
+
+    def _update_bands(self, full: set[int], mijk: np.ndarray, refetch: set[int],
+                      pre: tuple[np.ndarray, ...]) -> list[tuple[np.ndarray, np.ndarray]]:
         """Bring the active tiles' near-ground multisets and bands up to date — merge the voxels
-        that entered / left the kept set into them (:meth:`_merge_members`), fetch those of new,
-        fully recomputed or ambiguous tiles again (:meth:`_refetch_bands`) — and return the cells
-        (R, C) of the pairs a moved band passed (they change side: ground / not ground)."""
-        refetch = set(full) | set(self._active_keys(np.array(sorted(set(self._all_active()) - set(self._near)),
-                                                             np.int64)).tolist())
+        that entered / left the kept set into them (:meth:`_merge_members`), fetch those of the
+        tiles ``refetch`` (:meth:`_to_refetch`; their pairs are in ``pre``, a
+        :meth:`_pairs_of_cells` result) and of ambiguous ones again (:meth:`_refetch_bands`) — and
+        return the cells (R, C) of the pairs a moved band passed (they change side: ground / not ground)."""
         moved: dict[int, tuple[float, float]] = {}  # tile -> (lower, higher) of its old and new band
+        refetch = set(refetch)
+        covered = set(refetch)
         if len(mijk):
             self._merge_members(mijk, refetch, moved)
         if refetch:
-            self._refetch_bands(refetch, full, moved)
+            self._refetch_bands(refetch, full, moved, pre, covered)
         out = []
         for t, (lo, hi) in moved.items():  # a pair changes side (ground / not ground) iff lo < h <= hi
             hs, R, C, _ = self._near[t]
@@ -624,13 +641,19 @@ class GridBuilder:
                 continue
             self._set_band(t, g, moved, b)
 
-    def _refetch_bands(self, refetch: set[int], full: set[int], moved: dict[int, tuple[float, float]]) -> None:
+    def _refetch_bands(self, refetch: set[int], full: set[int], moved: dict[int, tuple[float, float]],
+                       pre: tuple[np.ndarray, ...], covered: set[int]) -> None:
         """The near-ground multisets of the tiles ``refetch`` from their pairs, and their bands (a
-        band move of a tile in ``full`` is not recorded: every cell of it is recomputed anyway)."""
+        band move of a tile in ``full`` is not recorded: every cell of it is recomputed anyway).
+        The pairs of the tiles ``covered`` are taken from ``pre`` (:meth:`_pairs_of_cells` of cells
+        that include all of theirs), those of the others fetched."""
         gz = self.world.a["ground_z"].reshape(-1)
         lo, hi = self._near_range()
-        TR, TC = self._tile_cells(np.array(sorted(refetch), np.int64))
-        v, PR, PC, f, _ = self._pairs_of_cells(TR, TC)
+        v, PR, PC, f = self._pairs_in(pre, *self._tile_cells(np.array(sorted(refetch & covered), np.int64)))
+        rest = refetch - covered
+        if rest:  # tiles found ambiguous by the merge: their pairs were not fetched yet
+            w, QR, QC, g, _ = self._pairs_of_cells(*self._tile_cells(np.array(sorted(rest), np.int64)))
+            v, PR, PC, f = np.r_[v, w], np.r_[PR, QR], np.r_[PC, QC], np.r_[f, g]
         h = self._height(v, gz[f])
         tk = self._tile_keys(PR, PC)
         near = np.isfinite(h) & (h >= lo) & (h <= hi)
@@ -648,15 +671,39 @@ class GridBuilder:
         for t in refetch:
             self._set_band(t, got_t.get(t, empty), None if t in full else moved)
 
-    def _recompute_cells(self, R: np.ndarray, C: np.ndarray, n_full: int) -> None:
+    def _pairs_in(self, pre: tuple[np.ndarray, ...], R: np.ndarray, C: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(v, R, C, flat) of the pairs of ``pre`` (a :meth:`_pairs_of_cells` result) in the cells (R, C)."""
+        want = np.zeros(self.world.a["known"].size, bool)
+        fw = self.world.flat_index(R, C)
+        want[fw[fw >= 0]] = True
+        sel = want[pre[3]]
+        return pre[0][sel], pre[1][sel], pre[2][sel], pre[3][sel]
+
+    def _recompute_cells(self, R: np.ndarray, C: np.ndarray, n_full: int, pre: tuple[np.ndarray, ...]) -> None:
         """Recompute the layers of the world cells (R, C) (duplicates allowed) from their pairs;
-        ``n_full`` tiles were recomputed whole (all active ones: :attr:`cells_recomputed` counts the box)."""
+        ``n_full`` tiles were recomputed whole (all active ones: :attr:`cells_recomputed` counts the box).
+        The pairs of the cells ``pre`` covers (a :meth:`_pairs_of_cells` result) are taken from it, the
+        others' fetched. A cell's pairs come from one of the two, in key order as fetched: a cell's
+        layers depend on the order of its own pairs only (sums, last write wins), so the result is
+        that of one fetch of all."""
         world = self.world
         if not len(R):
             self.cells_recomputed = 0
             return
         gz = world.a["ground_z"].reshape(-1)
-        v, PR, PC, f, cells = self._pairs_of_cells(R, C)
+        want = np.zeros(world.a["known"].size, bool)
+        fw = world.flat_index(R, C)
+        want[fw[fw >= 0]] = True
+        cells = np.flatnonzero(want)
+        have = want.copy()
+        have[pre[4]] = False  # wanted cells pre does not cover
+        sel = want[pre[3]]
+        v, PR, PC, f = pre[0][sel], pre[1][sel], pre[2][sel], pre[3][sel]
+        rest = np.flatnonzero(have)
+        if len(rest):
+            W = world.shape[1]
+            w, QR, QC, g, _ = self._pairs_of_cells(world.r0 + rest // W, world.c0 + rest % W)
+            v, PR, PC, f = np.r_[v, w], np.r_[PR, QR], np.r_[PC, QC], np.r_[f, g]
         h = self._height(v, gz[f])
         if self.s.ground_tol_m is None:
             tol = self._band_lookup(PR, PC, band_floor(self.store.voxel_size_m))
