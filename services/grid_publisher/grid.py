@@ -406,7 +406,12 @@ class GridBuilder:
             return np.zeros(0, np.int64)
         ck = column_keys(cols)
         ck = np.sort(ck) if unique else np.unique(ck)
-        return self.store.range_slots(*column_bounds(ck))
+        # runs of adjacent columns (j, j + 1, … of one i row) are one key range: a tile's 2 500
+        # columns become ~50 ranges, the same slots in the same key order for far fewer searches
+        brk = np.flatnonzero(ck[1:] != ck[:-1] + 1)
+        lo, _ = column_bounds(ck[np.r_[0, brk + 1]])
+        _, hi = column_bounds(ck[np.r_[brk, len(ck) - 1]])
+        return self.store.range_slots(lo, hi)
 
     def _voxel_cols_of_cells(self, R: np.ndarray, C: np.ndarray) -> np.ndarray:
         """(M, 2) voxel columns (i, j) whose xy squares may put a pair in the cells (R, C) (a superset)."""
