@@ -232,20 +232,21 @@ class VoxelStore:
         differs = np.zeros(len(new_keys), bool)  # re-observed voxels whose grid-relevant state changed
         if found.any():  # re-observed voxels: overwritten in place
             s = slot[found]
-            flip = (A["hits"][s] >= min_hits) != (vals["hits"][found] >= min_hits)
-            member.append(vals["ijk_"][found][flip].astype(np.int64))
-            sign.append(np.where(vals["hits"][found][flip] >= min_hits, 1, -1).astype(np.int8))
+            vf = {f: v[found] for f, v in vals.items()}  # once per field, for the comparison and the write
+            flip = (A["hits"][s] >= min_hits) != (vf["hits"] >= min_hits)
+            member.append(vf["ijk_"][flip].astype(np.int64))
+            sign.append(np.where(vf["hits"][flip] >= min_hits, 1, -1).astype(np.int8))
             d = flip.copy()
             for f in _CELL_FIELDS:
-                d |= A[f][s] != vals[f][found]
+                d |= A[f][s] != vf[f]
             if self.beams_matter:
                 beams = np.zeros(len(s), bool)
                 for f in _BEAM_FIELDS:
-                    beams |= A[f][s] != vals[f][found]
-                d |= beams if self.beams_of_evidence else beams & (vals["density_up"][found] < 0)
+                    beams |= A[f][s] != vf[f]
+                d |= beams if self.beams_of_evidence else beams & (vf["density_up"] < 0)
             differs[found] = d
-            for f, v in vals.items():
-                A[f][s] = v[found]
+            for f, v in vf.items():
+                A[f][s] = v
         fresh = ~found
         if fresh.any():  # new voxels: revive a dead main entry, else a new slot indexed by the buffer
             member.append(vals["ijk_"][fresh][vals["hits"][fresh] >= min_hits].astype(np.int64))
