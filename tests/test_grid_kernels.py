@@ -108,3 +108,53 @@ def test_scatter_min_max_equal_numpy_ufunc_at():
             assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True)
             changed += not np.array_equal(a, start, equal_nan=True)
     assert changed > 40
+
+
+def _random_store_builder(rng, settings):
+    from common.frames import MapUpdate
+    from services.grid_publisher.grid import GridBuilder
+
+    b = GridBuilder(settings)
+    m = 3000
+    ijk = np.unique(rng.integers(-40, 40, (m, 3)), axis=0).astype(np.int32)
+    m = len(ijk)
+    dens = rng.choice([0.5, 30.0, 400.0, 2400.0], m).astype(np.float32)
+    dens[rng.random(m) < 0.4] = np.nan  # no spectral evidence
+    f32 = lambda a: np.asarray(a, np.float32)  # noqa: E731
+    up = MapUpdate(robot="r1", seq=0, stamp_ns=0, frame_id="world", voxel_size_m=0.1, ijk=ijk,
+                   hits=rng.integers(1, 5, m).astype(np.uint32), density_kg_m2=dens, density_raised_kg_m2=dens.copy(),
+                   spectral_points=f32(np.where(rng.random(m) < 0.1, 0.0, rng.uniform(0, 3, m))),
+                   density_max_kg_m2=np.nan_to_num(dens), density_mean_kg_m2=np.nan_to_num(dens), p_plants=f32(rng.random(m)),
+                   class_id=rng.integers(0, 7, m).astype(np.uint8), last_seen_ns=np.zeros(m, np.int64),
+                   evicted_ijk=np.zeros((0, 3), np.int32), beam_through=rng.integers(0, 20, m).astype(np.uint32),
+                   beam_stopped=rng.integers(0, 30, m).astype(np.uint32),
+                   class_names=["Grass", "Vegetation", "Track", "Building", "Pedestrian", "Obstacle", "Other"])
+    b.store.apply(up)
+    return b
+
+
+def test_reduce_kernel_equals_the_numpy_reduce():
+    from services.grid_publisher.grid import GridSettings
+
+    rng = np.random.default_rng(3)
+    variants = [dict(), dict(local_ground_m=0.0), dict(geometric_cue=False), dict(solid_evidence_min_beams=0),
+                dict(unclassified_kg_m2=900.0, solid_min_beams=2), dict(robot_height_m=0.3, evidence_prior_points=0.5)]
+    checked = solid = 0
+    for trial in range(24):
+        s = GridSettings(**variants[trial % len(variants)])
+        b = _random_store_builder(rng, s)
+        nslot = len(b.store.col("ijk_"))
+        ncell = int(rng.integers(1, 300))
+        n = int(rng.integers(0, 6000))
+        cell = rng.integers(0, ncell, n)
+        v = rng.integers(0, nslot, n)
+        h = rng.uniform(-0.3, 1.4, n)
+        h[rng.random(n) < 0.02] = np.nan
+        tol = rng.choice([0.11, 0.2, 0.35], n)
+        got, want = b._reduce(cell, ncell, v, h, tol), b._reduce_numpy(cell, ncell, v, h, tol)
+        assert got.keys() == want.keys()
+        for k in want:
+            assert got[k].dtype == want[k].dtype and np.array_equal(got[k], want[k], equal_nan=True), k
+        checked += n
+        solid += int((want["density_kg_m2"] == s.solid_kg_m2).sum())
+    assert checked > 50_000 and solid > 0

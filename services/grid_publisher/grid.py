@@ -40,7 +40,7 @@ from services.grid_publisher.ground_band import (
     tile_bands,
 )
 from services.grid_publisher.ground_refit import GroundRefit
-from services.grid_publisher.kernels import multiset_update_many, scatter_max, scatter_min
+from services.grid_publisher.kernels import multiset_update_many, reduce_cells, scatter_max, scatter_min
 from services.grid_publisher.layers import GROUND_LAYERS, WorldLayers, empty_layers, terrain_layers
 from services.grid_publisher.voxel_store import VoxelStore
 
@@ -184,7 +184,24 @@ class GridBuilder:
         return (self.store.col("ijk_")[v, 2] + 0.5) * vs - g
 
     def _reduce(self, cell: np.ndarray, ncell: int, v: np.ndarray, h: np.ndarray, tol: np.ndarray) -> dict[str, np.ndarray]:
-        """Per cell (index ``cell`` < ``ncell``) of its pairs: the layers of docs/design.md §1.6 (flat arrays)."""
+        """Per cell (index ``cell`` < ``ncell``) of its pairs: the layers of docs/design.md §1.6 (flat
+        arrays) — :meth:`_reduce_numpy` compiled (kernels.reduce_cells: one pass over the pairs
+        instead of ~30 numpy passes; tests/test_grid_kernels.py checks them equal)."""
+        s, st = self.s, self.store
+        flat = {k: a.reshape(-1) for k, a in empty_layers(1, ncell, s.unknown_kg_m2).items() if k not in GROUND_LAYERS}
+        unclassified = s.unknown_kg_m2 if s.unclassified_kg_m2 is None else s.unclassified_kg_m2
+        reduce_cells(np.asarray(cell, np.int64), int(ncell), np.asarray(v, np.int64), np.asarray(h, np.float64),
+                      np.asarray(tol, np.float64), st.col("density_up"), st.col("weight"), st.col("p_plants"),
+                      st.col("class_id"), st.col("through"), st.col("stopped"), float(st.voxel_size_m),
+                      float(s.local_ground_m), float(s.robot_height_m), float(unclassified),
+                      float(s.evidence_prior_points), bool(s.geometric_cue), float(s.solid_max_permeability),
+                      int(s.solid_min_beams), int(s.solid_evidence_min_beams), float(s.solid_kg_m2),
+                      flat["density_kg_m2"], flat["known"], flat["classified"], flat["max_height"], flat["p_plants"],
+                      flat["class"])
+        return flat
+
+    def _reduce_numpy(self, cell: np.ndarray, ncell: int, v: np.ndarray, h: np.ndarray, tol: np.ndarray) -> dict[str, np.ndarray]:
+        """:meth:`_reduce` in numpy: the definition the compiled kernel is checked against."""
         s, st, vs = self.s, self.store, self.store.voxel_size_m
         flat = {k: a.reshape(-1) for k, a in empty_layers(1, ncell, s.unknown_kg_m2).items() if k not in GROUND_LAYERS}
         # the column's own ground: where its lowest voxel sits above the tile's plane by up to

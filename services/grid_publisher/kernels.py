@@ -4,7 +4,9 @@ tiles a MapUpdate touched, where the numpy versions paid a dozen small calls per
 - :func:`multiset_update_many`: :func:`~services.grid_publisher.ground_band.multiset_update` and
   :func:`~services.grid_publisher.ground_band.band_of_sorted` for many tiles at once (tests check
   them equal on random and tie-heavy cases, tests/test_grid_kernels.py);
-- :func:`scatter_min` / :func:`scatter_max`: ``np.minimum.at`` / ``np.maximum.at``.
+- :func:`scatter_min` / :func:`scatter_max`: ``np.minimum.at`` / ``np.maximum.at``;
+- :func:`reduce_cells`: the per-cell layers of a build's (voxel, cell) pairs
+  (``GridBuilder._reduce_numpy`` in one pass).
 """
 from __future__ import annotations
 
@@ -138,6 +140,99 @@ def scatter_max(out: np.ndarray, idx: np.ndarray, vals: np.ndarray) -> None:
     _scatter_max(out, np.asarray(idx, np.int64), np.asarray(vals, out.dtype))
 
 
+@njit(cache=True, nogil=True)
+def reduce_cells(cell, ncell, v, h, tol, d_up, wt, pp, cls, thr, stp, vs, local_ground_m, robot_height_m,
+                  unclassified, prior_points, geometric_cue, max_perm, min_beams, ev_min_beams, solid_kg,
+                  density, known, classified, max_height, p_plants, klass):  # pragma: no cover - compiled
+    """GridBuilder._reduce_numpy in one pass over the pairs and one over the cells (the same
+    float32 / float64 arithmetic; sums in pair order, as np.bincount; last write wins, as numpy)."""
+    n = len(cell)
+    hh = h.copy()
+    if local_ground_m > 0 and n:
+        low = np.full(ncell, np.inf)
+        for q in range(n):
+            c, x = cell[q], hh[q]
+            if not np.isnan(low[c]) and (np.isnan(x) or x < low[c]):
+                low[c] = x
+        for q in range(n):
+            lw = low[cell[q]]
+            hh[q] = hh[q] - (lw if (lw > 0) and (lw <= local_ground_m) else 0.0)
+    keep = np.zeros(n, np.bool_)
+    ob = np.zeros(n, np.bool_)
+    ev = np.zeros(n, np.bool_)
+    has_ob = np.zeros(ncell, np.bool_)
+    wsum, num, ppsum = np.zeros(ncell), np.zeros(ncell), np.zeros(ncell)
+    tsum, psum = np.zeros(ncell), np.zeros(ncell)
+    top = np.full(ncell, -np.inf, np.float32)
+    for q in range(n):
+        g = hh[q] <= tol[q]
+        o = (not g) and (hh[q] - 0.5 * vs < robot_height_m)
+        if not (g or o):
+            continue
+        keep[q] = True
+        c = cell[q]
+        known[c] = 1.0
+        if not o:
+            continue
+        ob[q] = True
+        has_ob[c] = True
+        i = v[q]
+        w, d = wt[i], d_up[i]
+        if d >= 0:
+            ev[q] = True
+            wsum[c] += np.float64(w)
+            num[c] += np.float64(w * d)
+            ppsum[c] += np.float64(w * pp[i])
+        tsum[c] += np.float64(thr[i])
+        psum[c] += np.float64(stp[i])
+        t32 = np.float32(hh[q] + 0.5 * vs)
+        if not np.isnan(top[c]) and (np.isnan(t32) or t32 > top[c]):
+            top[c] = t32
+    for c in range(ncell):
+        if known[c] > 0:
+            density[c] = 0.0
+            max_height[c] = 0.0
+            classified[c] = 1.0
+        if not has_ob[c]:
+            continue
+        he = wsum[c] > 0
+        if he:
+            density[c] = np.float32((num[c] + prior_points * unclassified) / (wsum[c] + prior_points))
+            p_plants[c] = np.float32(ppsum[c] / wsum[c])
+        else:
+            density[c] = np.float32(unclassified)
+            classified[c] = 0.0
+        if geometric_cue:
+            t, p = tsum[c], psum[c]
+            solid = (not he) and (p >= min_beams) and (t <= max_perm * (t + p))
+            if ev_min_beams > 0 and he and (p >= ev_min_beams) and (t <= max_perm * (t + p)):
+                solid = True
+            if solid:
+                density[c] = max(density[c], np.float32(solid_kg))
+        max_height[c] = top[c]
+    # semantics: the class of the heaviest source voxel, the ground's p_plants where no evidence
+    best = np.full(ncell, -np.inf)
+    for q in range(n):
+        if not keep[q]:
+            continue
+        c = cell[q]
+        src = ev[q] if wsum[c] > 0 else not ob[q]
+        if src:
+            x = np.float64(wt[v[q]])
+            if not np.isnan(best[c]) and (np.isnan(x) or x > best[c]):
+                best[c] = x
+    for q in range(n):
+        if not keep[q]:
+            continue
+        c = cell[q]
+        he = wsum[c] > 0
+        src = ev[q] if he else not ob[q]
+        if src and np.float64(wt[v[q]]) >= best[c]:
+            klass[c] = np.float32(cls[v[q]])
+            if not he:
+                p_plants[c] = pp[v[q]]
+
+
 def warm_up() -> None:
     """Compile (or load from numba's cache) the kernels with the types the builder calls them with."""
     e = np.zeros(0)
@@ -146,6 +241,10 @@ def warm_up() -> None:
                          np.array([1, 0]), np.array([1, 0]), np.array([1, 0]), np.array([1, -1]),
                          np.array([0, 2]), 0.1, 0.3)
     multiset_update_many([(e, ei, ei, ei)], e, ei, ei, ei, ei, np.array([0, 0]), 0.1, 0.3)
+    f32, z = np.zeros(1, np.float32), np.zeros(1, np.int64)
+    reduce_cells(z, 1, z, np.zeros(1), np.zeros(1), f32, f32, f32, np.zeros(1, np.uint8), np.zeros(1, np.uint32),
+                 np.zeros(1, np.uint32), 0.1, 0.2, 1.0, 250.0, 8.0, True, 0.15, 8, 16, 2400.0,
+                 f32.copy(), f32.copy(), f32.copy(), f32.copy(), f32.copy(), f32.copy())
     for dt in (np.float64, np.float32):
         scatter_min(np.zeros(1, dt), np.zeros(1, np.int64), np.zeros(1, dt))
         scatter_max(np.zeros(1, dt), np.zeros(1, np.int64), np.zeros(1, dt))
