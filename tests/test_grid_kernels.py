@@ -87,29 +87,6 @@ def test_multiset_update_many_of_no_tiles_and_empty_tiles():
     assert [a.tolist() for a in got[0]] == [[0.1], [1], [2], [3]] and bands[0] == floor
 
 
-def test_scatter_min_max_equal_numpy_ufunc_at():
-    from services.grid_publisher.kernels import scatter_max, scatter_min
-    rng = np.random.default_rng(11)
-    changed = 0
-    for trial in range(40):
-        dt = (np.float64, np.float32)[trial % 2]
-        n, m = int(rng.integers(1, 50)), int(rng.integers(0, 400))
-        start = rng.normal(size=n).astype(dt)
-        start[rng.random(n) < 0.1] = np.nan
-        start[rng.random(n) < 0.2] = np.inf if trial % 4 < 2 else -np.inf
-        idx = rng.integers(0, n, m)
-        vals = rng.normal(size=m).astype(np.float32 if trial % 3 else np.float64)
-        vals[rng.random(m) < 0.05] = np.nan
-        for ours, ref in ((scatter_min, np.minimum), (scatter_max, np.maximum)):
-            a, b = start.copy(), start.copy()
-            ours(a, idx, vals)
-            with np.errstate(invalid="ignore"):
-                ref.at(b, idx, vals.astype(dt))
-            assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True)
-            changed += not np.array_equal(a, start, equal_nan=True)
-    assert changed > 40
-
-
 def _random_store_builder(rng, settings):
     from common.frames import MapUpdate
     from services.grid_publisher.grid import GridBuilder
@@ -151,7 +128,8 @@ def test_reduce_kernel_equals_the_numpy_reduce():
         h = rng.uniform(-0.3, 1.4, n)
         h[rng.random(n) < 0.02] = np.nan
         tol = rng.choice([0.11, 0.2, 0.35], n)
-        got, want = b._reduce(cell, ncell, v, h, tol), b._reduce_numpy(cell, ncell, v, h, tol)
+        with np.errstate(invalid="ignore"):  # NaN heights in the numpy reference
+            got, want = b._reduce(cell, ncell, v, h, tol), b._reduce_numpy(cell, ncell, v, h, tol)
         assert got.keys() == want.keys()
         for k in want:
             assert got[k].dtype == want[k].dtype and np.array_equal(got[k], want[k], equal_nan=True), k

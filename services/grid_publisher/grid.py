@@ -40,7 +40,7 @@ from services.grid_publisher.ground_band import (
     tile_bands,
 )
 from services.grid_publisher.ground_refit import GroundRefit
-from services.grid_publisher.kernels import multiset_update_many, reduce_cells, scatter_max, scatter_min
+from services.grid_publisher.kernels import multiset_update_many, reduce_cells
 from services.grid_publisher.layers import GROUND_LAYERS, WorldLayers, empty_layers, terrain_layers
 from services.grid_publisher.voxel_store import VoxelStore
 
@@ -209,7 +209,7 @@ class GridBuilder:
         # the low beams see thick at close range), heights count from that voxel instead
         if s.local_ground_m > 0 and len(h):
             low = np.full(ncell, np.inf)
-            scatter_min(low, cell, h)
+            np.minimum.at(low, cell, h)
             off = np.where((low > 0) & (low <= s.local_ground_m), low, 0.0)
             h = h - off[cell]
         is_ground = h <= tol
@@ -251,7 +251,7 @@ class GridBuilder:
                                        s.solid_evidence_min_beams) & has_ev
             flat["density_kg_m2"][solid] = np.maximum(flat["density_kg_m2"][solid], s.solid_kg_m2)
         top = np.full(ncell, -np.inf, np.float32)
-        scatter_max(top, cell[ob], (h[ob] + 0.5 * vs).astype(np.float32))
+        np.maximum.at(top, cell[ob], (h[ob] + 0.5 * vs).astype(np.float32))
         flat["max_height"][has_ob] = top[has_ob]
         # semantics: the weighted Plants probability of the evidence up there, and the class of its
         # heaviest voxel; for a column of ground only (or no evidence up there), those of the ground
@@ -260,7 +260,7 @@ class GridBuilder:
         flat["p_plants"][has_ev] = (np.bincount(cell[ev], (w * pp)[ev], ncell) / np.where(has_ev, wsum, 1.0))[has_ev]
         src = np.where(has_ev[cell], ev, ~ob)
         best = np.full(ncell, -np.inf)
-        scatter_max(best, cell[src], w[src])
+        np.maximum.at(best, cell[src], w[src])
         win = src & (w >= best[cell])
         flat["class"][cell[win]] = st.col("class_id")[v[win]].astype(np.float32)
         gwin = win & ~has_ev[cell]

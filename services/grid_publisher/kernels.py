@@ -1,12 +1,11 @@
-"""The grid builder's per-tile loops, compiled (numba, one thread): one call per build for all the
-tiles a MapUpdate touched, where the numpy versions paid a dozen small calls per tile.
+"""The grid builder's loops, compiled (numba, one thread, no fastmath: the same float arithmetic
+as the numpy versions, which tests/test_grid_kernels.py checks them bit-equal against).
 
 - :func:`multiset_update_many`: :func:`~services.grid_publisher.ground_band.multiset_update` and
-  :func:`~services.grid_publisher.ground_band.band_of_sorted` for many tiles at once (tests check
-  them equal on random and tie-heavy cases, tests/test_grid_kernels.py);
-- :func:`scatter_min` / :func:`scatter_max`: ``np.minimum.at`` / ``np.maximum.at``;
+  :func:`~services.grid_publisher.ground_band.band_of_sorted` of every tile a build touches, one
+  compiled call per tile where the numpy versions paid a dozen small calls;
 - :func:`reduce_cells`: the per-cell layers of a build's (voxel, cell) pairs
-  (``GridBuilder._reduce_numpy`` in one pass).
+  (``GridBuilder._reduce_numpy`` in one pass over the pairs instead of ~30 numpy passes).
 """
 from __future__ import annotations
 
@@ -109,35 +108,6 @@ def multiset_update_many(old: list[tuple[np.ndarray, ...]], h: np.ndarray, R: np
                                              floor, cap)
         res.append(tuple(got) if ok else None)
     return res, band
-
-
-@njit(cache=True, nogil=True)
-def _scatter_min(out, idx, vals):  # pragma: no cover - compiled
-    for q in range(len(idx)):
-        c, x = idx[q], vals[q]
-        a = out[c]
-        if not np.isnan(a) and (np.isnan(x) or x < a):
-            out[c] = x
-
-
-@njit(cache=True, nogil=True)
-def _scatter_max(out, idx, vals):  # pragma: no cover - compiled
-    for q in range(len(idx)):
-        c, x = idx[q], vals[q]
-        a = out[c]
-        if not np.isnan(a) and (np.isnan(x) or x > a):
-            out[c] = x
-
-
-def scatter_min(out: np.ndarray, idx: np.ndarray, vals: np.ndarray) -> None:
-    """``np.minimum.at(out, idx, vals)`` (NaN propagates; ``vals`` cast to ``out``'s dtype), compiled:
-    numpy's ufunc.at cost ~1 ms per call on a build's ~10⁵ pairs."""
-    _scatter_min(out, np.asarray(idx, np.int64), np.asarray(vals, out.dtype))
-
-
-def scatter_max(out: np.ndarray, idx: np.ndarray, vals: np.ndarray) -> None:
-    """``np.maximum.at(out, idx, vals)`` (as :func:`scatter_min`)."""
-    _scatter_max(out, np.asarray(idx, np.int64), np.asarray(vals, out.dtype))
 
 
 @njit(cache=True, nogil=True)
@@ -245,6 +215,3 @@ def warm_up() -> None:
     reduce_cells(z, 1, z, np.zeros(1), np.zeros(1), f32, f32, f32, np.zeros(1, np.uint8), np.zeros(1, np.uint32),
                  np.zeros(1, np.uint32), 0.1, 0.2, 1.0, 250.0, 8.0, True, 0.15, 8, 16, 2400.0,
                  f32.copy(), f32.copy(), f32.copy(), f32.copy(), f32.copy(), f32.copy())
-    for dt in (np.float64, np.float32):
-        scatter_min(np.zeros(1, dt), np.zeros(1, np.int64), np.zeros(1, dt))
-        scatter_max(np.zeros(1, dt), np.zeros(1, np.int64), np.zeros(1, dt))
