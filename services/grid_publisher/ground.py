@@ -53,26 +53,6 @@ def lowest_of_sorted(ijk: np.ndarray) -> np.ndarray:
 SCORE_POINTS = 256
 
 
-_DRAWS: dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray | None]] = {}
-
-
-def _draws(seed: int, iterations: int, n_pts: int) -> tuple[np.ndarray, np.ndarray | None]:
-    """The random draws of :func:`fit_plane` for ``n_pts`` points: the candidates' point triples
-    and the scoring subset (None: all points). A generator seeded afresh per fit draws the same for
-    the same count, so they are kept per (seed, iterations, count) instead of drawn again (~0.1 ms
-    a fit, a dozen fits per build)."""
-    key = (seed, iterations, n_pts)
-    got = _DRAWS.get(key)
-    if got is None:
-        rng = np.random.default_rng(seed)
-        tri = rng.integers(0, n_pts, (iterations, 3)).astype(np.int32)
-        sub = None if n_pts <= SCORE_POINTS else rng.choice(n_pts, SCORE_POINTS, replace=False).astype(np.int32)
-        if len(_DRAWS) >= 1024:  # bounded (~3 MB): a tile holds at most a few thousand columns
-            _DRAWS.clear()
-        got = _DRAWS[key] = (tri, sub)
-    return got
-
-
 def fit_plane(points: np.ndarray, s: GroundSettings) -> np.ndarray | None:
     """RANSAC plane ``(a, b, c, d)`` with ``a x + b y + c z + d = 0``, c > 0, |n| = 1, refined by least
     squares on its inliers, or None when there are too few points or the plane is steeper than
@@ -85,8 +65,8 @@ def fit_plane(points: np.ndarray, s: GroundSettings) -> np.ndarray | None:
     n_pts = len(P)
     if n_pts < max(3, s.min_columns):
         return None
-    tri_idx, score_idx = _draws(s.seed, max(1, s.iterations), n_pts)
-    tri = P[tri_idx]
+    rng = np.random.default_rng(s.seed)
+    tri = P[rng.integers(0, n_pts, (max(1, s.iterations), 3))]
     nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     length = np.linalg.norm(nrm, axis=1)
     ok = length > 1e-12
@@ -96,7 +76,7 @@ def fit_plane(points: np.ndarray, s: GroundSettings) -> np.ndarray | None:
     d = -np.einsum("ij,ij->i", nrm, tri[:, 0])
     # candidates scored on at most SCORE_POINTS of the points (a fixed, seeded subset): the best of
     # 200 planes is as clear on 256 points as on a tile's 2 500, at a tenth of the cost
-    S = P if score_idx is None else P[score_idx]
+    S = P if n_pts <= SCORE_POINTS else P[rng.choice(n_pts, SCORE_POINTS, replace=False)]
     count = (np.abs(S @ nrm.T + d) < s.distance_m).sum(axis=0)  # (candidates,)
     count[~ok] = -1
     best = int(np.argmax(count))
