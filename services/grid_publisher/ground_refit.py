@@ -12,6 +12,7 @@ import time
 
 import numpy as np
 
+from common.sorted_keys import concat_ranges
 from common.voxel_index import BIAS, pack_ijk
 from services.grid_publisher.ground import GroundModel, lowest_of_sorted
 from services.grid_publisher.ground_band import TILE_KEY
@@ -119,24 +120,27 @@ class GroundRefit:
         a row run takes along are filtered out in :meth:`_refit_tiles`."""
         vs = self.store.voxel_size_m
         t = self.ground.s.tile_m
-        rows: dict[int, list[tuple[int, int]]] = {}
-        for tx, ty in tiles:  # voxel index ranges whose centres (i + 0.5)·vs can fall in the tile
-            i0, i1 = math.floor(tx * t / vs) - 1, math.ceil((tx + 1) * t / vs) + 1
-            j0, j1 = math.floor(ty * t / vs) - 1, math.ceil((ty + 1) * t / vs) + 1
-            for i in range(i0, i1 + 1):
-                rows.setdefault(i, []).append((j0, j1))
-        lo, hi = [], []
-        for i in sorted(rows):
-            spans = sorted(rows[i])
-            a, b = spans[0]
-            for c, d in spans[1:]:  # merge overlapping spans: the ranges must be disjoint and sorted
-                if c <= b + 1:
-                    b = max(b, d)
-                else:
-                    lo.append((i, a)), hi.append((i, b))
-                    a, b = c, d
-            lo.append((i, a)), hi.append((i, b))
-        lo_a, hi_a = np.array(lo, np.int64), np.array(hi, np.int64)
+        if not tiles:
+            return np.zeros((0, 3), np.int32)
+        ti = np.array(sorted(tiles), np.int64).reshape(-1, 2)
+        # voxel index ranges whose centres (i + 0.5)·vs can fall in each tile (per tile, as floats)
+        i0 = np.array([math.floor(tx * t / vs) - 1 for tx in ti[:, 0].tolist()], np.int64)
+        i1 = np.array([math.ceil((tx + 1) * t / vs) + 1 for tx in ti[:, 0].tolist()], np.int64)
+        j0 = np.array([math.floor(ty * t / vs) - 1 for ty in ti[:, 1].tolist()], np.int64)
+        j1 = np.array([math.ceil((ty + 1) * t / vs) + 1 for ty in ti[:, 1].tolist()], np.int64)
+        n = i1 - i0 + 1
+        I = concat_ranges(i0, i1 + 1)  # noqa: E741 - one (i, j0..j1) span per voxel row of each tile
+        A, B = np.repeat(j0, n), np.repeat(j1, n)
+        o = np.lexsort((B, A, I))
+        I, A, B = I[o], A[o], B[o]
+        # overlapping or adjacent spans of one row merge (the ranges must be disjoint and sorted): the
+        # running max of the span ends within a row, by an offset per row that keeps rows apart
+        off = (I - I[0]) * (1 << 23)
+        top = np.maximum.accumulate(B + off) - off
+        start = np.r_[True, (I[1:] != I[:-1]) | (A[1:] > top[:-1] + 1)]
+        first = np.flatnonzero(start)
+        last = np.r_[first[1:] - 1, len(I) - 1]
+        lo_a, hi_a = np.column_stack([I[first], A[first]]), np.column_stack([I[first], top[last]])
         k_lo = pack_ijk(np.column_stack([lo_a, np.full(len(lo_a), -BIAS)]))
         k_hi = pack_ijk(np.column_stack([hi_a, np.full(len(hi_a), BIAS - 1)]))
         return self.store.col("ijk_")[self.store.range_slots(k_lo, k_hi)]
