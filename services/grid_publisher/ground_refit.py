@@ -129,18 +129,18 @@ class GroundRefit:
         j0 = np.array([math.floor(ty * t / vs) - 1 for ty in ti[:, 1].tolist()], np.int64)
         j1 = np.array([math.ceil((ty + 1) * t / vs) + 1 for ty in ti[:, 1].tolist()], np.int64)
         n = i1 - i0 + 1
-        I = concat_ranges(i0, i1 + 1)  # noqa: E741 - one (i, j0..j1) span per voxel row of each tile
+        ri = concat_ranges(i0, i1 + 1)  # one (i, j0..j1) span per voxel row of each tile
         A, B = np.repeat(j0, n), np.repeat(j1, n)
-        o = np.lexsort((B, A, I))
-        I, A, B = I[o], A[o], B[o]
+        o = np.lexsort((B, A, ri))
+        ri, A, B = ri[o], A[o], B[o]
         # overlapping or adjacent spans of one row merge (the ranges must be disjoint and sorted): the
         # running max of the span ends within a row, by an offset per row that keeps rows apart
-        off = (I - I[0]) * (1 << 23)
+        off = (ri - ri[0]) * (1 << 23)
         top = np.maximum.accumulate(B + off) - off
-        start = np.r_[True, (I[1:] != I[:-1]) | (A[1:] > top[:-1] + 1)]
+        start = np.r_[True, (ri[1:] != ri[:-1]) | (A[1:] > top[:-1] + 1)]
         first = np.flatnonzero(start)
-        last = np.r_[first[1:] - 1, len(I) - 1]
-        lo_a, hi_a = np.column_stack([I[first], A[first]]), np.column_stack([I[first], top[last]])
+        last = np.r_[first[1:] - 1, len(ri) - 1]
+        lo_a, hi_a = np.column_stack([ri[first], A[first]]), np.column_stack([ri[first], top[last]])
         k_lo = pack_ijk(np.column_stack([lo_a, np.full(len(lo_a), -BIAS)]))
         k_hi = pack_ijk(np.column_stack([hi_a, np.full(len(hi_a), BIAS - 1)]))
         return self.store.col("ijk_")[self.store.range_slots(k_lo, k_hi)]
