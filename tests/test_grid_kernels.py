@@ -136,3 +136,13 @@ def test_reduce_kernel_equals_the_numpy_reduce():
         checked += n
         solid += int((want["density_kg_m2"] == s.solid_kg_m2).sum())
     assert checked > 50_000 and solid > 0
+
+
+def test_percentile10_equals_numpy():
+    from services.grid_publisher.ground import percentile10
+
+    rng = np.random.default_rng(2)
+    for t in range(3000):
+        n = int(rng.integers(1, 300))
+        z = rng.normal(0, 0.3, n) if t % 2 else (rng.integers(-5, 5, n) + 0.5) * 0.1 - rng.normal()
+        assert percentile10(z) == float(np.percentile(z, 10))

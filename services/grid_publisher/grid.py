@@ -495,10 +495,13 @@ class GridBuilder:
             return np.zeros(0)
         x0, y0 = int(tx.min()), int(ty.min())
         lut = np.full((int(tx.max()) - x0 + 1, int(ty.max()) - y0 + 1), floor)
-        for t, b in self._band.items():
-            i, j = (t + TILE_KEY // 2) // TILE_KEY - x0, t - ((t + TILE_KEY // 2) // TILE_KEY) * TILE_KEY - y0
-            if 0 <= i < lut.shape[0] and 0 <= j < lut.shape[1]:
-                lut[i, j] = b
+        if self._band:
+            t = np.fromiter(self._band.keys(), np.int64, len(self._band))
+            b = np.fromiter(self._band.values(), np.float64, len(self._band))
+            x = (t + TILE_KEY // 2) // TILE_KEY
+            i, j = x - x0, t - x * TILE_KEY - y0
+            ok = (i >= 0) & (i < lut.shape[0]) & (j >= 0) & (j < lut.shape[1])
+            lut[i[ok], j[ok]] = b[ok]
         return lut[tx - x0, ty - y0]
 
     def _update_state(self, changed_tiles: set[int], K: np.ndarray, n: int) -> None:

@@ -49,6 +49,18 @@ def lowest_of_sorted(ijk: np.ndarray) -> np.ndarray:
     return np.flatnonzero(first)
 
 
+def percentile10(z: np.ndarray) -> float:
+    """``float(np.percentile(z, 10))`` (linear method, the same float64 arithmetic; checked equal on
+    100 k random and voxel-lattice cases) off one sort, without its ~50 µs of per-call overhead."""
+    s = np.sort(z)
+    n = len(s)
+    v = (n - 1) * 0.1
+    i0 = math.floor(v)
+    a, b = float(s[i0]), float(s[min(i0 + 1, n - 1)])
+    g, d = v - i0, b - a
+    return a + d * g if g < 0.5 else b - d * (1 - g)
+
+
 #: at most this many points score the RANSAC candidates (:func:`fit_plane`)
 SCORE_POINTS = 256
 
@@ -144,7 +156,7 @@ class GroundModel:
                 self.fitted.pop(t, None)
             else:
                 self.fitted[t] = plane
-            self.level[t] = float(np.percentile(pts[:, 2], 10))
+            self.level[t] = percentile10(pts[:, 2])
         for t in list(self.level):  # tiles whose voxels are all gone
             if t not in present and (tiles is None or t in tiles):
                 self.level.pop(t, None)
