@@ -37,10 +37,10 @@ from services.grid_publisher.ground_band import (
     TILE_KEY,
     band_floor,
     band_of_sorted,
-    multiset_update,
     tile_bands,
 )
 from services.grid_publisher.ground_refit import GroundRefit
+from services.grid_publisher.kernels import multiset_update_many, reduce_cells
 from services.grid_publisher.layers import GROUND_LAYERS, WorldLayers, empty_layers, terrain_layers
 from services.grid_publisher.voxel_store import VoxelStore
 
@@ -184,7 +184,24 @@ class GridBuilder:
         return (self.store.col("ijk_")[v, 2] + 0.5) * vs - g
 
     def _reduce(self, cell: np.ndarray, ncell: int, v: np.ndarray, h: np.ndarray, tol: np.ndarray) -> dict[str, np.ndarray]:
-        """Per cell (index ``cell`` < ``ncell``) of its pairs: the layers of docs/design.md §1.6 (flat arrays)."""
+        """Per cell (index ``cell`` < ``ncell``) of its pairs: the layers of docs/design.md §1.6 (flat
+        arrays) — :meth:`_reduce_numpy` compiled (kernels.reduce_cells: one pass over the pairs
+        instead of ~30 numpy passes; tests/test_grid_kernels.py checks them equal)."""
+        s, st = self.s, self.store
+        flat = {k: a.reshape(-1) for k, a in empty_layers(1, ncell, s.unknown_kg_m2).items() if k not in GROUND_LAYERS}
+        unclassified = s.unknown_kg_m2 if s.unclassified_kg_m2 is None else s.unclassified_kg_m2
+        reduce_cells(np.asarray(cell, np.int64), int(ncell), np.asarray(v, np.int64), np.asarray(h, np.float64),
+                      np.asarray(tol, np.float64), st.col("density_up"), st.col("weight"), st.col("p_plants"),
+                      st.col("class_id"), st.col("through"), st.col("stopped"), float(st.voxel_size_m),
+                      float(s.local_ground_m), float(s.robot_height_m), float(unclassified),
+                      float(s.evidence_prior_points), bool(s.geometric_cue), float(s.solid_max_permeability),
+                      int(s.solid_min_beams), int(s.solid_evidence_min_beams), float(s.solid_kg_m2),
+                      flat["density_kg_m2"], flat["known"], flat["classified"], flat["max_height"], flat["p_plants"],
+                      flat["class"])
+        return flat
+
+    def _reduce_numpy(self, cell: np.ndarray, ncell: int, v: np.ndarray, h: np.ndarray, tol: np.ndarray) -> dict[str, np.ndarray]:
+        """:meth:`_reduce` in numpy: the definition the compiled kernel is checked against."""
         s, st, vs = self.s, self.store, self.store.voxel_size_m
         flat = {k: a.reshape(-1) for k, a in empty_layers(1, ncell, s.unknown_kg_m2).items() if k not in GROUND_LAYERS}
         # the column's own ground: where its lowest voxel sits above the tile's plane by up to
@@ -389,7 +406,9 @@ class GridBuilder:
         r, c = flat // W, flat % W
         r = np.clip(np.concatenate([r, r - 1, r + 1, r, r]), 1, H - 2)
         c = np.clip(np.concatenate([c, c, c, c - 1, c + 1]), 1, W - 2)
-        cells = np.unique(r * W + c)
+        mark = np.zeros(H * W, bool)  # the sorted unique cells, without np.unique's sort
+        mark[r * W + c] = True
+        cells = np.flatnonzero(mark)
         r, c = cells // W, cells % W
         g = a["ground_z"]
         ring = np.stack([g[r - 1, c - 1], g[r - 1, c], g[r - 1, c + 1], g[r, c - 1], g[r, c], g[r, c + 1],
@@ -404,7 +423,12 @@ class GridBuilder:
             return np.zeros(0, np.int64)
         ck = column_keys(cols)
         ck = np.sort(ck) if unique else np.unique(ck)
-        return self.store.range_slots(*column_bounds(ck))
+        # runs of adjacent columns (j, j + 1, … of one i row) are one key range: a tile's 2 500
+        # columns become ~50 ranges, the same slots in the same key order for far fewer searches
+        brk = np.flatnonzero(ck[1:] != ck[:-1] + 1)
+        lo, _ = column_bounds(ck[np.r_[0, brk + 1]])
+        _, hi = column_bounds(ck[np.r_[brk, len(ck) - 1]])
+        return self.store.range_slots(lo, hi)
 
     def _voxel_cols_of_cells(self, R: np.ndarray, C: np.ndarray) -> np.ndarray:
         """(M, 2) voxel columns (i, j) whose xy squares may put a pair in the cells (R, C) (a superset)."""
@@ -451,6 +475,9 @@ class GridBuilder:
         fw = world.flat_index(R, C)
         want[fw[fw >= 0]] = True
         cells = np.flatnonzero(want)
+        if not len(cells):
+            z = np.zeros(0, np.int64)
+            return z, z, z, z, z
         H, W = world.shape
         one = abs(self.store.voxel_size_m - self.s.resolution_m) < 1e-12  # one voxel column per cell and back
         idx = self._column_voxels(self._voxel_cols_of_cells(world.r0 + cells // W, world.c0 + cells % W), unique=one)
@@ -468,10 +495,13 @@ class GridBuilder:
             return np.zeros(0)
         x0, y0 = int(tx.min()), int(ty.min())
         lut = np.full((int(tx.max()) - x0 + 1, int(ty.max()) - y0 + 1), floor)
-        for t, b in self._band.items():
-            i, j = (t + TILE_KEY // 2) // TILE_KEY - x0, t - ((t + TILE_KEY // 2) // TILE_KEY) * TILE_KEY - y0
-            if 0 <= i < lut.shape[0] and 0 <= j < lut.shape[1]:
-                lut[i, j] = b
+        if self._band:
+            t = np.fromiter(self._band.keys(), np.int64, len(self._band))
+            b = np.fromiter(self._band.values(), np.float64, len(self._band))
+            x = (t + TILE_KEY // 2) // TILE_KEY
+            i, j = x - x0, t - x * TILE_KEY - y0
+            ok = (i >= 0) & (i < lut.shape[0]) & (j >= 0) & (j < lut.shape[1])
+            lut[i[ok], j[ok]] = b[ok]
         return lut[tx - x0, ty - y0]
 
     def _update_state(self, changed_tiles: set[int], K: np.ndarray, n: int) -> None:
@@ -496,16 +526,22 @@ class GridBuilder:
         keep = self._in_active(DR, DC)
         R, C = [DR[keep]], [DC[keep]]
         self._forget_inactive_bands()
-        if self.s.ground_tol_m is None:  # adaptive bands: further cells whose voxels a moved band passed
-            for r, c in self._update_bands(full, mijk):
+        adaptive = self.s.ground_tol_m is None
+        refetch = self._to_refetch(full) if adaptive else set()
+        if full:
+            FR, FC = self._tile_cells(np.array(sorted(full), np.int64))
+            R.append(FR)
+            C.append(FC)
+        # one fetch of the pairs of the touched cells, of the full tiles and of the tiles whose
+        # near-ground pairs are fetched again (both uses read it: they overlap by the full tiles)
+        XR, XC = self._tile_cells(np.array(sorted(refetch - full), np.int64))
+        pre = self._pairs_of_cells(np.concatenate(R + [XR]), np.concatenate(C + [XC]))
+        if adaptive:  # adaptive bands: further cells whose voxels a moved band passed
+            for r, c in self._update_bands(full, mijk, refetch, pre):
                 R.append(r)
                 C.append(c)
         self._rebuild_bands = False
-        if full:
-            FR, FC = self._tile_cells(np.array(sorted(full), np.int64))
-            R.insert(1, FR)
-            C.insert(1, FC)
-        self._recompute_cells(np.concatenate(R), np.concatenate(C), len(full))
+        self._recompute_cells(np.concatenate(R), np.concatenate(C), len(full), pre)
 
     def _reset_world(self) -> None:
         """Forget the world-lattice layers, the active tiles and the bands: the next build recomputes all."""
@@ -550,18 +586,26 @@ class GridBuilder:
             for t in np.setdiff1d(known, self._active_keys(known), assume_unique=True).tolist():
                 del self._near[t]
 
-    def _update_bands(self, full: set[int], mijk: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    def _to_refetch(self, full: set[int]) -> set[int]:
+        """The tiles whose near-ground multisets are fetched again: new, fully recomputed ones and
+        active ones without one."""
+        return set(full) | set(self._active_keys(np.array(sorted(set(self._all_active()) - set(self._near)),
+                                                          np.int64)).tolist())
+
+    def _update_bands(self, full: set[int], mijk: np.ndarray, refetch: set[int],
+                      pre: tuple[np.ndarray, ...]) -> list[tuple[np.ndarray, np.ndarray]]:
         """Bring the active tiles' near-ground multisets and bands up to date — merge the voxels
-        that entered / left the kept set into them (:meth:`_merge_members`), fetch those of new,
-        fully recomputed or ambiguous tiles again (:meth:`_refetch_bands`) — and return the cells
-        (R, C) of the pairs a moved band passed (they change side: ground / not ground)."""
-        refetch = set(full) | set(self._active_keys(np.array(sorted(set(self._all_active()) - set(self._near)),
-                                                             np.int64)).tolist())
+        that entered / left the kept set into them (:meth:`_merge_members`), fetch those of the
+        tiles ``refetch`` (:meth:`_to_refetch`; their pairs are in ``pre``, a
+        :meth:`_pairs_of_cells` result) and of ambiguous ones again (:meth:`_refetch_bands`) — and
+        return the cells (R, C) of the pairs a moved band passed (they change side: ground / not ground)."""
         moved: dict[int, tuple[float, float]] = {}  # tile -> (lower, higher) of its old and new band
+        refetch = set(refetch)
+        covered = set(refetch)
         if len(mijk):
             self._merge_members(mijk, refetch, moved)
         if refetch:
-            self._refetch_bands(refetch, full, moved)
+            self._refetch_bands(refetch, full, moved, pre, covered)
         out = []
         for t, (lo, hi) in moved.items():  # a pair changes side (ground / not ground) iff lo < h <= hi
             hs, R, C, _ = self._near[t]
@@ -575,12 +619,15 @@ class GridBuilder:
         cap = max(band_floor(self.store.voxel_size_m), self.s.max_ground_tol_m)
         return -cap, cap + self.s.local_ground_m
 
-    def _set_band(self, t: int, near: tuple[np.ndarray, ...], moved: dict[int, tuple[float, float]] | None) -> None:
-        """Tile ``t``'s near-ground multiset becomes ``near`` and its band follows; a band that moved
-        is recorded in ``moved`` (unless None)."""
+    def _set_band(self, t: int, near: tuple[np.ndarray, ...], moved: dict[int, tuple[float, float]] | None,
+                  band: float | None = None) -> None:
+        """Tile ``t``'s near-ground multiset becomes ``near`` and its band (``band`` when already
+        known) follows; a band that moved is recorded in ``moved`` (unless None)."""
         self._near[t] = near
         floor = band_floor(self.store.voxel_size_m)
-        b_new, b_old = band_of_sorted(near[0], self.store.voxel_size_m, self.s.max_ground_tol_m), self._band.get(t, floor)
+        if band is None:
+            band = band_of_sorted(near[0], self.store.voxel_size_m, self.s.max_ground_tol_m)
+        b_new, b_old = band, self._band.get(t, floor)
         if moved is not None and b_new != b_old:
             moved[t] = (min(b_new, b_old), max(b_new, b_old))
         self._band[t] = b_new
@@ -608,23 +655,30 @@ class GridBuilder:
         order = sel[np.argsort(tk[sel], kind="stable")]
         ks = tk[order]
         starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
-        ends = np.r_[starts[1:], len(ks)]
-        for a, b in zip(starts, ends, strict=True):  # one merge per tile, not per voxel
-            t = int(ks[a])
-            o = order[a:b]
-            got = multiset_update(self._near[t], h[o], MR[o], MC[o], mkey[o], msign[o])
-            if got is None:  # an ambiguous removal: fetch the tile's pairs again
+        tiles = ks[starts].tolist()
+        # every tile's merge and band in one compiled call (kernels.multiset_update_many)
+        floor = band_floor(vs)
+        got, bands = multiset_update_many([self._near[t] for t in tiles], h[order], MR[order], MC[order], mkey[order],
+                                          msign[order], np.r_[starts, len(ks)], floor, max(floor, self.s.max_ground_tol_m))
+        for t, g, b in zip(tiles, got, bands.tolist(), strict=True):
+            if g is None:  # an ambiguous removal: fetch the tile's pairs again
                 refetch.add(t)
                 continue
-            self._set_band(t, got, moved)
+            self._set_band(t, g, moved, b)
 
-    def _refetch_bands(self, refetch: set[int], full: set[int], moved: dict[int, tuple[float, float]]) -> None:
+    def _refetch_bands(self, refetch: set[int], full: set[int], moved: dict[int, tuple[float, float]],
+                       pre: tuple[np.ndarray, ...], covered: set[int]) -> None:
         """The near-ground multisets of the tiles ``refetch`` from their pairs, and their bands (a
-        band move of a tile in ``full`` is not recorded: every cell of it is recomputed anyway)."""
+        band move of a tile in ``full`` is not recorded: every cell of it is recomputed anyway).
+        The pairs of the tiles ``covered`` are taken from ``pre`` (:meth:`_pairs_of_cells` of cells
+        that include all of theirs), those of the others fetched."""
         gz = self.world.a["ground_z"].reshape(-1)
         lo, hi = self._near_range()
-        TR, TC = self._tile_cells(np.array(sorted(refetch), np.int64))
-        v, PR, PC, f, _ = self._pairs_of_cells(TR, TC)
+        v, PR, PC, f = self._pairs_in(pre, *self._tile_cells(np.array(sorted(refetch & covered), np.int64)))
+        rest = refetch - covered
+        if rest:  # tiles found ambiguous by the merge: their pairs were not fetched yet
+            w, QR, QC, g, _ = self._pairs_of_cells(*self._tile_cells(np.array(sorted(rest), np.int64)))
+            v, PR, PC, f = np.r_[v, w], np.r_[PR, QR], np.r_[PC, QC], np.r_[f, g]
         h = self._height(v, gz[f])
         tk = self._tile_keys(PR, PC)
         near = np.isfinite(h) & (h >= lo) & (h <= hi)
@@ -642,15 +696,39 @@ class GridBuilder:
         for t in refetch:
             self._set_band(t, got_t.get(t, empty), None if t in full else moved)
 
-    def _recompute_cells(self, R: np.ndarray, C: np.ndarray, n_full: int) -> None:
+    def _pairs_in(self, pre: tuple[np.ndarray, ...], R: np.ndarray, C: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(v, R, C, flat) of the pairs of ``pre`` (a :meth:`_pairs_of_cells` result) in the cells (R, C)."""
+        want = np.zeros(self.world.a["known"].size, bool)
+        fw = self.world.flat_index(R, C)
+        want[fw[fw >= 0]] = True
+        sel = want[pre[3]]
+        return pre[0][sel], pre[1][sel], pre[2][sel], pre[3][sel]
+
+    def _recompute_cells(self, R: np.ndarray, C: np.ndarray, n_full: int, pre: tuple[np.ndarray, ...]) -> None:
         """Recompute the layers of the world cells (R, C) (duplicates allowed) from their pairs;
-        ``n_full`` tiles were recomputed whole (all active ones: :attr:`cells_recomputed` counts the box)."""
+        ``n_full`` tiles were recomputed whole (all active ones: :attr:`cells_recomputed` counts the box).
+        The pairs of the cells ``pre`` covers (a :meth:`_pairs_of_cells` result) are taken from it, the
+        others' fetched. A cell's pairs come from one of the two, in key order as fetched: a cell's
+        layers depend on the order of its own pairs only (sums, last write wins), so the result is
+        that of one fetch of all."""
         world = self.world
         if not len(R):
             self.cells_recomputed = 0
             return
         gz = world.a["ground_z"].reshape(-1)
-        v, PR, PC, f, cells = self._pairs_of_cells(R, C)
+        want = np.zeros(world.a["known"].size, bool)
+        fw = world.flat_index(R, C)
+        want[fw[fw >= 0]] = True
+        cells = np.flatnonzero(want)
+        have = want.copy()
+        have[pre[4]] = False  # wanted cells pre does not cover
+        sel = want[pre[3]]
+        v, PR, PC, f = pre[0][sel], pre[1][sel], pre[2][sel], pre[3][sel]
+        rest = np.flatnonzero(have)
+        if len(rest):
+            W = world.shape[1]
+            w, QR, QC, g, _ = self._pairs_of_cells(world.r0 + rest // W, world.c0 + rest % W)
+            v, PR, PC, f = np.r_[v, w], np.r_[PR, QR], np.r_[PC, QC], np.r_[f, g]
         h = self._height(v, gz[f])
         if self.s.ground_tol_m is None:
             tol = self._band_lookup(PR, PC, band_floor(self.store.voxel_size_m))
