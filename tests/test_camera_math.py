@@ -126,3 +126,37 @@ def test_shipped_cms_v_profile_is_valid_and_calibrated():
     p = CameraProfile.from_toml(Path(__file__).resolve().parents[1] / "services/camera_calibration/profiles/cms_v.toml")
     assert p.grid_shape == (341, 426) and p.camera == "cms"
     assert not np.allclose(p.M_array(), default_profile().M_array())  # crosstalk-corrected, not the nominal M
+
+
+@pytest.mark.parametrize("distortion", [[0.0] * 5, [-2.0, 0.5, 0.004, -0.003, 0.0], [6.0, 0.0, 0.0, 0.0, 0.0]])
+def test_cube_kernel_matches_the_numpy_opencv_reference(distortion):
+    """The compiled pass (process) against the numpy/OpenCV path (process_reference) on a textured,
+    noisy mosaic with saturated and dark patches: with M = 1.3·I + offset the intensities, hence the
+    reflectance, are bit-identical (cv2.remap's 1/32-px weights, BORDER_CONSTANT 0, including the
+    pixels whose samples lie partly or wholly outside the plane); with a full M, float32 rounding."""
+    rng = np.random.default_rng(11)
+    p = small(raw_w=99, raw_h=75, distortion=distortion)  # 33×25 grid
+    tex = lambda c, x, y: 0.3 + 0.2 * np.sin(0.7 * x + c) * np.cos(0.5 * y - c)  # noqa: E731
+    raw = synthetic_raw(p, tex, 0.003, 1.5).astype(np.int64) + rng.integers(-40, 40, (p.raw_height, p.raw_width))
+    raw[30:39, 60:72] = p.full_scale_dn  # saturated superpixels
+    raw[45:48, 9:15] = p.saturation_dn  # saturated: at the level
+    raw[3:15, 3:24] = np.array(p.dark_dn)[0]  # dark
+    raw = np.clip(raw, 0, p.full_scale_dn).astype(np.uint16)
+    for exact, M in ((True, np.hstack([1.3 * np.eye(8), 0.01 * np.ones((8, 1))])),
+                     (False, np.hstack([np.eye(8) + 0.05 * rng.normal(size=(8, 8)), 0.02 * rng.normal(size=(8, 1))]))):
+        pipe = CubePipeline(p.updated(M=M.tolist()))
+        got, ref = pipe.process(raw, 0.003, 1.5, 12), pipe.process_reference(raw, 0.003, 1.5, 12)
+        assert got.reflectance.shape == ref.reflectance.shape == (25, 33, 8) and got.reflectance.dtype == np.float32
+        if exact:
+            assert np.array_equal(got.reflectance, ref.reflectance)
+        else:
+            np.testing.assert_allclose(got.reflectance, ref.reflectance, rtol=0, atol=1e-6)
+        assert np.array_equal(got.valid, ref.valid)
+        assert (got.saturated_fraction, got.dark_fraction) == (ref.saturated_fraction, ref.dark_fraction)
+        assert 0 < got.saturated_fraction and 0 < got.dark_fraction and 0.3 < got.valid.mean() < 1
+    sx, sy = (np.stack([m[0][..., k] for m in pipe.maps]).astype(int) for k in (0, 1))
+    wholly_out = (sx < -1) | (sx >= 33) | (sy < -1) | (sy >= 25)
+    partly_out = ~wholly_out & ((sx == -1) | (sx == 32) | (sy == -1) | (sy == 24))
+    # the border cases are exercised: samples partly outside the plane (no or pincushion distortion),
+    # wholly outside (pincushion corners); barrel distortion samples inside only
+    assert (partly_out.any(), wholly_out.any()) == (distortion[0] >= 0, distortion[0] > 0)

@@ -10,6 +10,10 @@ The M product is single-core matmuls on row blocks (see ``_apply_M``), the norma
 uint16 copy of the planes and allocates no float32 temporaries; the 8 band remaps are most of what
 remains (figures: docs/benchmarks.md §6): each band has its own sub-pixel shift, and folding the
 shift into a separate resample would change the values (two bilinear steps ≠ one).
+
+:meth:`CubePipeline.process` runs all of that (sampling, normalisation, M, dark and saturation
+flags) as one compiled pass (:mod:`services.camera_calibration.kernels`) over the same fixed-point
+maps; :meth:`CubePipeline.process_reference` is the numpy/OpenCV path it is tested against.
 """
 from __future__ import annotations
 
@@ -21,6 +25,7 @@ import numpy as np
 from common.camera import CameraProfile
 from common.demosaic import channel_maps, check_mosaic
 from common.radiometry import exposure_factor, gain_maps
+from services.camera_calibration.kernels import cube_kernel, pack_maps, remap_weights
 
 
 @dataclass
@@ -36,7 +41,7 @@ class CubePipeline:
 
     MM_ROWS = 4096  # pixels per block of the M product (see _apply_M)
 
-    def __init__(self, profile: CameraProfile):
+    def __init__(self, profile: CameraProfile, threads: int = 1):
         self.profile = profile
         h, w = profile.grid_shape
         self.shape = (h, w)
@@ -56,6 +61,13 @@ class CubePipeline:
         self.distortion = np.zeros(5)
         self._norm = np.empty((B, h, w), np.float32)  # per-frame buffer of the normalised planes
         self._gk, self._gk_for = self.gains, None
+        # the kernel's inputs: the same fixed-point maps stacked per band, remap's weight table
+        self.threads = max(1, int(threads))
+        self._offs = np.ascontiguousarray(profile.channel_offsets()[:B], np.int64)
+        self._kf = pack_maps(np.stack([m[0] for m in self.maps]), np.stack([m[1] for m in self.maps]))
+        self._norm_pad = np.zeros((B, h + 2, w + 2), np.float32)  # the kernel's planes, zero ring
+        self._wtab = remap_weights()
+        self._dark32 = np.ascontiguousarray(self.dark[:, 0, 0], np.float32)
 
     def intensities(self, raw: np.ndarray, exposure_s: float, gain: float) -> tuple[np.ndarray, np.ndarray]:
         """Undistorted, aligned band intensities (B, h, w) float32 (planar) and the raw saturation map (h, w).
@@ -71,13 +83,11 @@ class CubePipeline:
         sat = views[0] >= p.saturation_dn
         for v in views[1:]:
             sat |= v >= p.saturation_dn
-        k = np.float32(exposure_factor(exposure_s, gain, p))
-        if self._gk_for != k:
-            self._gk, self._gk_for = self.gains * k, k
+        gk = self._gains_k(exposure_s, gain)
         norm = self._norm
         for b, v in enumerate(views):
             np.subtract(v, self.dark[b], out=norm[b], dtype=np.float32)
-        np.multiply(norm, self._gk, out=norm)
+        np.multiply(norm, gk, out=norm)
         out = np.empty((self.B, h, w), np.float32)
         for b in range(self.B):
             cv2.remap(norm[b], self.maps[b][0], self.maps[b][1], cv2.INTER_LINEAR, dst=out[b],
@@ -102,7 +112,33 @@ class CubePipeline:
         out += self.offset
         return out.reshape(h, w, B)
 
+    def _gains_k(self, exposure_s: float, gain: float) -> np.ndarray:
+        k = np.float32(exposure_factor(exposure_s, gain, self.profile))
+        if self._gk_for != k:
+            self._gk, self._gk_for = self.gains * k, k
+        return self._gk
+
     def process(self, raw: np.ndarray, exposure_s: float, gain: float, bit_depth: int | None = None) -> CubeResult:
+        """Raw mosaic -> cube in one compiled pass (module docstring); the values of
+        :meth:`process_reference` (intensities bit-identical, M product to float32 rounding)."""
+        check_mosaic(raw, self.profile, bit_depth)
+        if (self._offs < 0).any():  # a band without a mosaic cell: only the reference handles it
+            return self.process_reference(raw, exposure_s, gain)
+        import numba
+
+        p = self.profile
+        gk = self._gains_k(exposure_s, gain)
+        numba.set_num_threads(min(self.threads, numba.config.NUMBA_NUM_THREADS))
+        r, dark, sat = cube_kernel(np.ascontiguousarray(raw), self._offs, self._dark32, gk, self._kf, self._wtab,
+                                   self.Mt, self.offset, p.dark_margin, int(p.saturation_dn), self._norm_pad)
+        sat_u = cv2.remap(sat.view(np.uint8), self.centre_maps[0], self.centre_maps[1], cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=1)
+        valid = self.inside & (sat_u == 0) & ~dark
+        return CubeResult(r, valid, float(sat.mean()), float(dark.mean()))
+
+    def process_reference(self, raw: np.ndarray, exposure_s: float, gain: float,
+                          bit_depth: int | None = None) -> CubeResult:
+        """The numpy/OpenCV path (normalised planes, 8 ``cv2.remap``, blocked matmul)."""
         check_mosaic(raw, self.profile, bit_depth)
         i, sat = self.intensities(raw, exposure_s, gain)
         h, w = self.shape
