@@ -19,7 +19,7 @@ sums in another order than OpenCV/BLAS's matmul (float32 rounding, ~1e-7).
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import njit, prange, uint64
 
 
 def remap_weights() -> np.ndarray:
@@ -44,7 +44,7 @@ def pack_maps(xy: np.ndarray, fxy: np.ndarray) -> np.ndarray:
     k = (sy + 1) * (w + 2) + (sx + 1)
     packed = k * 1024 + (fxy.astype(np.int64) & 1023)
     packed[outside] = 0
-    if packed.max() >= 2**31:
+    if packed.max() >= 2**31:  # (read as unsigned by the kernel)
         raise ValueError(f"a {h}×{w} band grid is too large for the kernel's int32 maps")
     return np.ascontiguousarray(packed, np.int32)
 
@@ -52,44 +52,58 @@ def pack_maps(xy: np.ndarray, fxy: np.ndarray) -> np.ndarray:
 @njit(cache=True, nogil=True, parallel=True)
 def _cube(raw, offs, dark, gk, kf, wtab, Mt, off, dark_margin, sat_dn, norm,
           out_r, out_dark, out_sat):  # pragma: no cover - compiled
+    # indices are unsigned (uint64): numba then emits no negative-index wraparound per load
+    # (a third less time in the sampling loop)
     B, h, w = gk.shape[0], gk.shape[1], gk.shape[2]
-    W2 = w + 2
-    for y in prange(h):  # the normalised planes (padded by a zero ring) and the saturation flags
+    W2, one, three = uint64(w + 2), uint64(1), uint64(3)
+    for yy in prange(h):  # the normalised planes (padded by a zero ring) and the saturation flags
+        y = uint64(yy)
         for x in range(w):
-            out_sat[y, x] = False
-        for b in range(B):
-            r, c0, db = 3 * y + offs[b, 0], offs[b, 1], dark[b]
-            for x in range(w):
-                dn = raw[r, c0 + 3 * x]
+            out_sat[y, uint64(x)] = False
+        for bb in range(B):
+            b = uint64(bb)
+            r, c0, db = three * y + uint64(offs[b, 0]), uint64(offs[b, 1]), dark[b]
+            nr, gr, rr = norm[b, y + one], gk[b, y], raw[r]
+            for xx in range(w):
+                x = uint64(xx)
+                dn = rr[c0 + three * x]
                 if dn >= sat_dn:
                     out_sat[y, x] = True
-                norm[b, y + 1, x + 1] = (np.float32(dn) - db) * gk[b, y, x]
-    for y in prange(h):  # bilinear samples as cv2.remap takes them, then dark and M
+                nr[x + one] = (np.float32(dn) - db) * gr[x]
+    for yy in prange(h):  # bilinear samples as cv2.remap takes them, then dark and M
+        y = uint64(yy)
         i = np.empty((B, w), np.float32)
         acc = np.empty(w, np.float32)
-        for b in range(B):
-            n = norm[b].ravel()
-            for x in range(w):
-                v = kf[b, y, x]
-                k, wi = v >> 10, v & 1023
-                i[b, x] = (n[k] * wtab[wi, 0] + n[k + 1] * wtab[wi, 1]
-                           + n[k + W2] * wtab[wi, 2] + n[k + W2 + 1] * wtab[wi, 3])
-        for x in range(w):
-            dk = True
-            for b in range(B):
-                if not (i[b, x] < dark_margin):
-                    dk = False
-            out_dark[y, x] = dk
-        for c in range(B):  # over x innermost (vectorised), each sum in b's order
-            for x in range(w):
-                acc[x] = i[0, x] * Mt[0, c]
-            for b in range(1, B):
-                m = Mt[b, c]
-                for x in range(w):
-                    acc[x] += i[b, x] * m
+        for bb in range(B):
+            b = uint64(bb)
+            n, kr, ir = norm[b].ravel(), kf[b, y], i[b]
+            for xx in range(w):
+                x = uint64(xx)
+                v = uint64(kr[x])
+                k, wi = v >> uint64(10), v & uint64(1023)
+                ir[x] = (n[k] * wtab[wi, uint64(0)] + n[k + one] * wtab[wi, one]
+                         + n[k + W2] * wtab[wi, uint64(2)] + n[k + W2 + one] * wtab[wi, three])
+        dk = out_dark[y]  # every band below the margin, band by band (vectorised)
+        for xx in range(w):
+            dk[uint64(xx)] = True
+        for bb in range(B):
+            ib = i[uint64(bb)]
+            for xx in range(w):
+                x = uint64(xx)
+                dk[x] = dk[x] & (ib[x] < dark_margin)
+        ro = out_r[y]
+        for cc in range(B):  # over x innermost (vectorised), each sum in b's order
+            c = uint64(cc)
+            i0, m0 = i[uint64(0)], Mt[uint64(0), c]
+            for xx in range(w):
+                acc[uint64(xx)] = i0[uint64(xx)] * m0
+            for bb in range(1, B):
+                ib, m = i[uint64(bb)], Mt[uint64(bb), c]
+                for xx in range(w):
+                    acc[uint64(xx)] += ib[uint64(xx)] * m
             o = off[c]
-            for x in range(w):
-                out_r[y, x, c] = acc[x] + o
+            for xx in range(w):
+                ro[uint64(xx), c] = acc[uint64(xx)] + o
 
 
 def cube_kernel(raw, offs, dark, gk, kf, wtab, Mt, off, dark_margin, sat_dn, norm=None):
