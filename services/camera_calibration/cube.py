@@ -133,8 +133,10 @@ class CubePipeline:
                                    self.Mt, self.offset, p.dark_margin, int(p.saturation_dn), self._norm_pad)
         sat_u = cv2.remap(sat.view(np.uint8), self.centre_maps[0], self.centre_maps[1], cv2.INTER_LINEAR,
                           borderMode=cv2.BORDER_CONSTANT, borderValue=1)
-        valid = self.inside & (sat_u == 0) & ~dark
-        return CubeResult(r, valid, float(sat.mean()), float(dark.mean()))
+        valid = self.inside & (sat_u == 0)
+        valid &= ~dark
+        n = sat.size  # counts: the same fractions as the reference's means (exact sums of 0/1)
+        return CubeResult(r, valid, np.count_nonzero(sat) / n, np.count_nonzero(dark) / n)
 
     def process_reference(self, raw: np.ndarray, exposure_s: float, gain: float,
                           bit_depth: int | None = None) -> CubeResult:
