@@ -1,19 +1,20 @@
 """One raw mosaic -> calibrated reflectance cube, with every map precomputed once per profile.
 
-Steps (vectorised): split the 3×3 mosaic into band planes; saturation flags on the raw DN;
+Steps (the reference, :meth:`CubePipeline.process_reference`): split the 3×3 mosaic into band planes; saturation flags on the raw DN;
 dark/flat/exposure normalisation; one ``cv2.remap`` per band that both interpolates the band to
 the superpixel centres and undistorts (maps from ``cv2.initUndistortRectifyMap`` with the
 profile's K kept as the cube's K); ``r = M [i; 1]`` per pixel; ``valid`` = inside the image,
 not saturated, not dark.
 
-The M product is single-core matmuls on row blocks (see ``_apply_M``), the normalisation stacks no
-uint16 copy of the planes and allocates no float32 temporaries; the 8 band remaps are most of what
-remains (figures: docs/benchmarks.md §6): each band has its own sub-pixel shift, and folding the
-shift into a separate resample would change the values (two bilinear steps ≠ one).
+There the M product is single-core matmuls on row blocks (see ``_apply_M``), the normalisation
+stacks no uint16 copy of the planes and allocates no float32 temporaries, and the 8 band remaps are
+most of what remains: each band has its own sub-pixel shift, and folding the shift into a separate
+resample would change the values (two bilinear steps ≠ one).
 
-:meth:`CubePipeline.process` runs all of that (sampling, normalisation, M, dark and saturation
-flags) as one compiled pass (:mod:`services.camera_calibration.kernels`) over the same fixed-point
-maps; :meth:`CubePipeline.process_reference` is the numpy/OpenCV path it is tested against.
+:meth:`CubePipeline.process` (the default) runs the normalisation, the sampling with remap's own
+weights from the same fixed-point maps, M and the dark and saturation flags as one compiled pass
+(:mod:`services.camera_calibration.kernels`): the reference's intensities bit for bit, M to float32
+rounding, at less than half its CPU (figures: docs/benchmarks.md §6 and the camera item of §10).
 """
 from __future__ import annotations
 

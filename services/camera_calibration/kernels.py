@@ -53,7 +53,6 @@ def pack_maps(xy: np.ndarray, fxy: np.ndarray) -> np.ndarray:
 def _cube(raw, offs, dark, gk, kf, wtab, Mt, off, dark_margin, sat_dn, norm,
           out_r, out_dark, out_sat):  # pragma: no cover - compiled
     # indices are unsigned (uint64): numba then emits no negative-index wraparound per load
-    # (a third less time in the sampling loop)
     B, h, w = gk.shape[0], gk.shape[1], gk.shape[2]
     W2, one, three = uint64(w + 2), uint64(1), uint64(3)
     for yy in prange(h):  # the normalised planes (padded by a zero ring) and the saturation flags
