@@ -24,6 +24,7 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -e '.[dev]'
+	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m deploy.warm_kernels
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -15,6 +15,9 @@ COPY replay ./replay
 COPY deploy ./deploy
 RUN pip install --no-cache-dir . \
  && mkdir -p /var/lib/tta/map /var/lib/tta/calibration /var/lib/tta/recordings /opt/tta/certs
+# numba's kernels compiled into the image (from /, so the installed package, not this source tree, is
+# what gets the cache): a container starts with every service warm instead of compiling for seconds
+RUN cd / && OPENBLAS_NUM_THREADS=1 python -m deploy.warm_kernels
 
 # Zenoh TLS configs use paths relative to the working directory: mount the output of
 # `tta certs --out certs` at /opt/tta/certs.

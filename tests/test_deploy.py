@@ -112,6 +112,17 @@ def test_dockerfile_is_one_image_with_tta_as_entry_point():
     for src in re.findall(r"^COPY (\S+)", text, re.M):
         assert (ROOT / src).exists(), f"Dockerfile copies {src} which does not exist"
     assert f"WORKDIR {IN_IMAGE.rstrip('/')}" in text
+    assert "python -m deploy.warm_kernels" in text  # the image starts warm
+
+
+def test_warm_kernels_compiles_or_loads_every_services_kernels(capsys):
+    from deploy.warm_kernels import WARM, main
+
+    assert main() == 0
+    out = capsys.readouterr().out
+    assert [line.split()[1] for line in out.splitlines()[:-1]] == [f"service={name}" for name, _ in WARM]
+    assert {name for name, _ in WARM} == {"camera_calibration", "lidar_odometry", "fusion", "map_keeper",
+                                          "grid_publisher", "path_scorer"}
 
 
 def test_example_config_loads():
