@@ -206,6 +206,22 @@ class Service:
     def setup(self) -> None:
         """Called once the session is open, before any frame arrives."""
 
+    def warm_in_background(self, warm_up, *args) -> threading.Thread:
+        """Run ``warm_up(*args)`` (compile or load a service's numba kernels: numba's first call in a
+        process costs ~1 s of CPU even from its cache) in a daemon thread, so neither the liveliness
+        token nor the first frame waits for it. Logs ``kernel_ready`` or ``kernel_warmup_failed``
+        (never fatal: the first frame compiles again and reports)."""
+        def run() -> None:
+            try:
+                warm_up(*args)
+                self.log.info("kernel_ready service=%s", self.name)
+            except Exception as e:
+                self.log.error("kernel_warmup_failed service=%s error=%r", self.name, e)
+
+        t = threading.Thread(target=run, name=f"{self.name}-warmup", daemon=True)
+        t.start()
+        return t
+
     def on_frame(self, input_name: str, frame: Frame) -> None:
         """Handle one valid frame; publish results with :meth:`publish`."""
 

@@ -13,32 +13,6 @@ import sys
 import time
 
 
-def _fusion() -> None:
-    import numpy as np
-
-    from common.camera import default_profile
-    from services.fusion.classes import GaussianClassModel
-    from services.fusion.safe import SafetyModel
-    from services.fusion.segmentation import DEFAULT_MODEL, DEFAULT_SAFETY_MODEL
-
-    wl = default_profile().centres_nm()
-    spectra = np.full((4, len(wl)), 0.3, np.float32)
-    GaussianClassModel.load(DEFAULT_MODEL).predict(spectra, wl)
-    SafetyModel.load(DEFAULT_SAFETY_MODEL).plants(spectra, wl)
-
-
-def _path_scorer() -> None:
-    import numpy as np
-
-    from common.config import OBSTACLE_KG_M2
-    from common.frames import RobotProfile
-    from services.path_scorer.candidates import paper_fan
-    from services.path_scorer.scoring import score_paths
-
-    score_paths(paper_fan(0, 0, 0, 2.0, 4), None, np.zeros((4, 4), np.float32), np.zeros(2), 0.5, RobotProfile(),
-                veto_kg_m2=OBSTACLE_KG_M2)
-
-
 def _keeper() -> None:
     from common.config import PAPER_CLASSES
     from services.map_keeper.keeper import warm_up
@@ -58,10 +32,10 @@ def _kernels(module: str):
 #: (service, what compiles its kernels)
 WARM = (("camera_calibration", _kernels("services.camera_calibration.kernels")),
         ("lidar_odometry", _kernels("services.lidar_odometry.kernels")),
-        ("fusion", _fusion),
+        ("fusion", _kernels("services.fusion.segmentation")),
         ("map_keeper", _keeper),
         ("grid_publisher", _kernels("services.grid_publisher.kernels")),
-        ("path_scorer", _path_scorer))
+        ("path_scorer", _kernels("services.path_scorer.scoring")))
 
 
 def main() -> int:

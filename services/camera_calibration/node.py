@@ -11,7 +11,6 @@ dark pixels are kept with ``valid = False``.
 from __future__ import annotations
 
 import collections
-import threading
 
 from common.camera import load_profile
 from common.codec import FrameError
@@ -44,16 +43,7 @@ class CameraCalibration(Service):
         self.cubes_out = 0
 
     def setup(self) -> None:
-        # the compiled cube pass in the background (numba's first call costs ~1 s of CPU): the
-        # liveliness token must not wait for it, and the first frame should not pay for it either
-        def warm() -> None:
-            try:
-                warm_up()
-                self.log.info("kernel_ready service=%s", self.name)
-            except Exception as e:  # never fatal: the first frame compiles again and reports
-                self.log.error("kernel_warmup_failed service=%s error=%r", self.name, e)
-
-        threading.Thread(target=warm, name="cube-warmup", daemon=True).start()
+        self.warm_in_background(warm_up)  # the compiled cube pass
         p = self.profile
         self.log.info("profile camera=%s path=%s bands=%d raw=%dx%d bit_depth=%d grid=%dx%d", p.camera,
                       self.profile_path or "default", p.n_bands, p.raw_width, p.raw_height, p.bit_depth,

@@ -45,7 +45,7 @@ from services.fusion.otsu import StableThreshold
 from services.fusion.pairing import Pairing
 from services.fusion.projection import nearest_sample, project_to_image, spectra_on_points
 from services.fusion.safe import SafetyModel
-from services.fusion.segmentation import DEFAULT_MODEL, DEFAULT_SAFETY_MODEL, Segmenter
+from services.fusion.segmentation import DEFAULT_MODEL, DEFAULT_SAFETY_MODEL, Segmenter, warm_up
 
 CUBE = SpectralCube.schema_id
 
@@ -118,6 +118,9 @@ class Fusion(Service):
         self.stats = collections.Counter()
 
     # --- inputs -------------------------------------------------------------------------------
+    def setup(self) -> None:
+        self.warm_in_background(warm_up)  # the class and safety models' kernels (segmentation.warm_up)
+
     def on_frame(self, input_name: str, frame) -> None:
         if input_name == "cube":
             self.pairing.camera_seen()  # a frame it cannot use says the camera is up too

@@ -134,3 +134,14 @@ class Segmenter:
         """Eq. 4 per point with the prior where there is no spectrum."""
         return density_with_prior(class_prob_all, has_spectrum, class_densities(self.classes), prior_kg_m2)
 
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the shipped class model's and safety model's kernels
+    (~15 s of CPU cold, ~0.3 s from the cache) on a few spectra at the demo camera's bands."""
+    from common.camera import default_profile
+
+    wl = default_profile().centres_nm()
+    spectra = np.full((4, len(wl)), 0.3, np.float32)
+    GaussianClassModel.load(DEFAULT_MODEL).predict(spectra, wl)
+    SafetyModel.load(DEFAULT_SAFETY_MODEL).plants(spectra, wl)

@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import logging
 import math
-import threading
 import time
 
 import numpy as np
@@ -183,15 +182,7 @@ class GridPublisher(Service):
         return now >= self._tat - 1.0 / self.max_hz
 
     def setup(self) -> None:
-        # the compiled per-tile loops in the background (numba's first call costs ~0.7 s of CPU even
-        # from its cache): the first map update should not pay for them
-        def warm() -> None:
-            try:
-                warm_up()
-            except Exception as e:  # never fatal: the first build compiles again and reports
-                self.log.error("kernel_warmup_failed service=%s error=%r", self.name, e)
-
-        threading.Thread(target=warm, name="grid-warmup", daemon=True).start()
+        self.warm_in_background(warm_up)  # the compiled per-tile loops
         # a (re)started publisher loads the keeper's whole map first: it would otherwise only ever
         # know the voxels that change from now on
         self._resync("start")

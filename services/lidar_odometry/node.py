@@ -15,7 +15,6 @@ logged once each; resets (gap, jump, NaN pose) are logged with their reason and 
 """
 from __future__ import annotations
 
-import threading
 from typing import Any
 
 import numpy as np
@@ -166,16 +165,7 @@ class LidarOdometryService(Service):
         self._extr = frame
 
     def setup(self) -> None:
-        # the compiled per-point passes in the background (numba's first call costs ~1 s of CPU): the
-        # liveliness token must not wait for them, and the first scan should not pay for them either
-        def warm() -> None:
-            try:
-                warm_up()
-                self.log.info("kernel_ready service=%s", self.name)
-            except Exception as e:  # never fatal: the first scan compiles again and reports
-                self.log.error("kernel_warmup_failed service=%s error=%r", self.name, e)
-
-        threading.Thread(target=warm, name="odometry-warmup", daemon=True).start()
+        self.warm_in_background(warm_up)  # the compiled per-point passes
         if self.imu is not None:  # in the transport's thread: a scan needs the sample of its own time,
             # and through the worker's round-robin queue the 100 Hz samples fell behind the 10 Hz scans
             self._imu_sub = self.session.declare_subscriber(

@@ -23,7 +23,6 @@ at setup so that numba's first call does not fall on a cloud. Figures: docs/benc
 """
 from __future__ import annotations
 
-import threading
 from typing import Any
 
 import numpy as np
@@ -64,18 +63,7 @@ class MapKeeperService(Service):
         self._since_update = 0
 
     def setup(self) -> None:
-        # the compiled kernels in the background (numba's first call costs ~1 s of CPU): neither the
-        # liveliness token nor the first clouds should wait for them (services/map_keeper/kernels.py)
-        classes = self.cfg.classes
-
-        def warm() -> None:
-            try:
-                warm_up(classes)
-                self.log.info("kernel_ready service=%s", self.name)
-            except Exception as e:  # never fatal: the first cloud compiles again and reports
-                self.log.error("kernel_warmup_failed service=%s error=%r", self.name, e)
-
-        threading.Thread(target=warm, name="map-keeper-warmup", daemon=True).start()
+        self.warm_in_background(warm_up, self.cfg.classes)  # services/map_keeper/kernels.py
         self.keeper = MapKeeper(self.settings, self.cfg.classes, self.data_dir, self.log)
         if not self.data_dir:
             self.log.info("map_memory_only service=%s (no --opt data_dir: nothing persists)", self.name)

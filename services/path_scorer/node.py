@@ -28,7 +28,6 @@ the candidates ``blocked`` and the scores with every candidate blocked (``none_c
 from __future__ import annotations
 
 import math
-import threading
 import time
 
 import numpy as np
@@ -39,7 +38,7 @@ from common.frames import Grid, PathCandidates, PathScores, RobotProfile
 from common.service import Input, Output, QueryError, Service
 from services.path_scorer.candidates import lattice, paper_fan
 from services.path_scorer.options import Options
-from services.path_scorer.scoring import Scores, obstacle_prefix, score_paths
+from services.path_scorer.scoring import Scores, obstacle_prefix, score_paths, warm_up
 from services.path_scorer.swept import prefix_sums
 
 
@@ -171,16 +170,7 @@ class PathScorer(Service):
         return self._frame(sc, c.paths, c.seq, max(c.stamp_ns, self.grid.stamp_ns))
 
     def setup(self) -> None:
-        # compile (or load from numba's cache) the span kernel in the background: a fresh checkout
-        # compiles for seconds, and the liveliness token must not wait for it (the first frame does)
-        def warm() -> None:
-            try:
-                score_paths(paper_fan(0, 0, 0, 2.0, 4), None, np.zeros((4, 4), np.float32), np.zeros(2), 0.5, RobotProfile())
-                self.log.info("kernel_ready service=%s", self.name)
-            except Exception as e:  # never fatal: the first real call compiles again and reports
-                self.log.error("kernel_warmup_failed service=%s error=%r", self.name, e)
-
-        threading.Thread(target=warm, name="path-scorer-warmup", daemon=True).start()
+        self.warm_in_background(warm_up)  # the span kernel (scoring.warm_up)
         # a (re)started scorer starts from the latest grid, not from nothing until the next one
         payload = self.query("grid", timeout_s=2.0)
         if payload is not None:

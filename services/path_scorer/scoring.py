@@ -146,3 +146,14 @@ def score_paths(paths: np.ndarray, n_poses: np.ndarray | None, density_kg_m2: np
         veto_prefix = obstacle_prefix(density_kg_m2, veto_kg_m2)
     obst = obstacle_cells(paths, n, origin_xy, resolution_m, veto_prefix, profile)
     return Scores(alpha, mass, length, cells, choose(alpha, length, blocked=obst > 0), obst)
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the span kernel as the service calls it, the veto's
+    sweeps included (a fresh checkout compiles for seconds)."""
+    from common.config import OBSTACLE_KG_M2
+    from services.path_scorer.candidates import paper_fan
+
+    d = np.zeros((4, 4), np.float32)
+    d[0, 0] = OBSTACLE_KG_M2
+    score_paths(paper_fan(0, 0, 0, 2.0, 4), None, d, np.zeros(2), 0.5, RobotProfile(), veto_kg_m2=OBSTACLE_KG_M2)
