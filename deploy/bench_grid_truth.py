@@ -92,15 +92,16 @@ def main(args: argparse.Namespace) -> int:
     grids = None
     if args.rebuild:
         from common.cli import config_from_args
+        from common.options import coerce_strings
+        from deploy.cmd_run import parse_options
         from deploy.grid_rebuild import rebuild_last_grid
+        from deploy.service_options import options_model
 
-        def opts(pairs: list[str]) -> dict[str, str]:
-            bad = [p for p in pairs if "=" not in p]
-            if bad:
-                raise ValueError(f"expected KEY=VALUE, got {bad[0]!r}")
-            return dict(p.split("=", 1) for p in pairs)
+        def opts(service: str, pairs: list[str]) -> dict:
+            return coerce_strings(options_model(service), parse_options(pairs))
 
-        g = rebuild_last_grid(Path(args.outputs), config_from_args(args), opts(args.keeper_opt), opts(args.grid_opt))
+        g = rebuild_last_grid(Path(args.outputs), config_from_args(args), opts("map_keeper", args.keeper_opt),
+                              opts("grid_publisher", args.grid_opt))
         grids = [g] if g is not None else []
     res = score_grids(Path(args.recording), Path(args.outputs), args.robot or "r1", args.radius, args.tol, args.all_grids,
                       grids=grids)

@@ -89,11 +89,11 @@ def rescored(grids: list, options: dict[str, str], cfg=None) -> list:
     (:meth:`common.service.Runner.offline`: its built-in candidates and options, no Zenoh)."""
     from common.codec import decode, encode
     from common.config import TtaConfig
+    from common.options import coerce_strings
     from common.service import Runner
     from services.path_scorer.node import PathScorer
 
-    opts = {k: (None if v == "none" else v) for k, v in options.items()}
-    scorer = PathScorer(cfg or TtaConfig(), opts)
+    scorer = PathScorer(cfg or TtaConfig(), coerce_strings(PathScorer.options_model, options))
     runner = Runner.offline(scorer)
     for g in grids:
         runner.inbox.push("grid", encode(g), 0)
@@ -217,11 +217,9 @@ def _grid_figures(g, truth, T, masks, tol_m, binary_dilation, M) -> dict:
 
 def main(args: argparse.Namespace) -> int:
     from common.bench_report import write_json
+    from deploy.cmd_run import parse_options
 
-    bad = [p for p in (args.rescore or []) if "=" not in p]
-    if bad:
-        raise ValueError(f"--rescore: expected KEY=VALUE, got {bad[0]!r}")
-    rescore = None if args.rescore is None else dict(p.split("=", 1) for p in args.rescore)
+    rescore = None if args.rescore is None else parse_options(args.rescore)
     res = safety_scores(Path(args.recording), Path(args.outputs), args.robot or "r1", args.tol, rescore)
     grid = res.get("grid", {})
     for name, row in grid.get("solid_green", {}).items():
