@@ -55,10 +55,12 @@ def deskew_first_order(points: np.ndarray, times_s: np.ndarray, twist: np.ndarra
 
 
 class PoseBuffer:
-    """Timed ``T_world_base`` samples (stamp order; out-of-order ones are inserted in place)."""
+    """Timed ``T_world_base`` samples (stamp order; out-of-order ones are inserted in place),
+    thread-safe (filled from the transport's callback, read by the worker)."""
 
     def __init__(self, keep_s: float = 5.0):
         self.keep_ns = int(keep_s * 1e9)
+        self.lock = threading.Lock()
         self.stamps: list[int] = []
         self.poses: list[np.ndarray] = []
         self.twists: list[np.ndarray] = []
@@ -69,6 +71,10 @@ class PoseBuffer:
     def add(self, stamp_ns: int, T_world_base: np.ndarray, twist: np.ndarray | None = None) -> None:
         """One sample; ``twist`` (v, w in the base frame, per second) None: from the sample before."""
         T = np.asarray(T_world_base, float)
+        with self.lock:
+            self._add(int(stamp_ns), T, twist)
+
+    def _add(self, stamp_ns: int, T: np.ndarray, twist: np.ndarray | None) -> None:
         i = bisect.bisect_left(self.stamps, stamp_ns)
         if i < len(self.stamps) and self.stamps[i] == stamp_ns:
             return  # a duplicate
@@ -88,6 +94,10 @@ class PoseBuffer:
         """``T_world_base`` at ``stamp_ns``: interpolated between the samples around it, or the
         nearest sample moved on with its velocity when ``stamp_ns`` lies at most ``max_age_s``
         outside them; None otherwise."""
+        with self.lock:
+            return self._at(int(stamp_ns), max_age_s)
+
+    def _at(self, stamp_ns: int, max_age_s: float) -> np.ndarray | None:
         if not self.stamps:
             return None
         i = bisect.bisect_left(self.stamps, stamp_ns)

@@ -62,10 +62,11 @@ class LidarOdometryService(Service):
         self._gyro_logged = False
         self.imu_rejected = 0
         self.inputs["scan"] = Input("lidar_scan", LidarScan, mode="fifo", depth=o.depth)
-        if o.source == "external":  # every sample kept: poses are interpolated between them
-            schema = ExternalOdometry if o.external_input == "ext_odometry" else Pose
-            self.inputs["external"] = Input(o.external_input, schema, mode="fifo", depth=512)
+        if o.source == "external":  # its own subscriber (setup), every sample kept: poses are interpolated
             self.external = PoseBuffer()
+            self._external_schema = ExternalOdometry if o.external_input == "ext_odometry" else Pose
+        self.external_received = self.external_rejected = 0
+        self._external_sub = None
         self._imu_sub = None  # the IMU frame's rotation in base_link (from calib/extrinsics when it names it)
         self.imu_frame, self.R_base_imu = "", np.eye(3)
         self.extrinsics_from = "robot_profile"
@@ -170,11 +171,27 @@ class LidarOdometryService(Service):
             # and through the worker's round-robin queue the 100 Hz samples fell behind the 10 Hz scans
             self._imu_sub = self.session.declare_subscriber(
                 self.keys.topic("ext_imu"), zenoh.handlers.Callback(self._on_imu, indirect=False))
+        if self.options.source == "external":  # likewise: a scan handled before the poses of its own time
+            # were (the worker's round-robin, or a scan queued while it warmed up) was skipped for no pose
+            self._external_sub = self.session.declare_subscriber(
+                self.keys.topic(self.options.external_input),
+                zenoh.handlers.Callback(self._on_external, indirect=False))
 
     def close(self) -> None:
-        if self._imu_sub is not None:
-            self._imu_sub.undeclare()
-            self._imu_sub = None
+        for sub in (self._imu_sub, self._external_sub):
+            if sub is not None:
+                sub.undeclare()
+        self._imu_sub = self._external_sub = None
+
+    def _on_external(self, sample) -> None:
+        try:
+            self._external_pose(decode(sample.payload.to_bytes(), self._external_schema, robot=self.cfg.robot))
+            self.external_received += 1
+        except FrameError as e:
+            self.external_rejected += 1
+            if self.external_rejected == 1 or self.external_rejected % 1000 == 0:
+                self.log.warning("rejected service=%s input=external schema=%s field=%s reason=%s total=%d", self.name,
+                                 e.schema, e.field, e.reason, self.external_rejected)
 
     def _on_imu(self, sample) -> None:
         try:
@@ -253,8 +270,6 @@ class LidarOdometryService(Service):
     def on_frame(self, input_name: str, frame: Frame) -> None:
         if input_name == "extrinsics":
             return self._extrinsics(frame)  # type: ignore[arg-type]
-        if input_name == "external":
-            return self._external_pose(frame)
         assert isinstance(frame, LidarScan)
         if self.options.source == "external":
             return self._external_scan(frame)
@@ -296,7 +311,8 @@ class LidarOdometryService(Service):
                 "state_errors": self.state_errors, "source": self.options.source, "extrinsics": self.extrinsics_from,
                 "imu_samples": len(self.imu) if self.imu is not None else None,
                 "gyro_scans": self.odometry.gyro_used, "gyro_bias_deg_s": round(float(np.degrees(self.odometry.yaw.bias_rad_s)), 5),
-                "imu_rejected": self.imu_rejected, "external_skipped": self.external_skipped}
+                "imu_rejected": self.imu_rejected, "external_skipped": self.external_skipped,
+                "external_received": self.external_received, "external_rejected": self.external_rejected}
 
 
 def make_service(cfg: TtaConfig, options: dict | None = None) -> LidarOdometryService:
