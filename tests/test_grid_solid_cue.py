@@ -9,7 +9,7 @@ import numpy as np
 
 from common.config import PAPER_CLASSES
 from common.frames import DensityCloud, MapUpdate
-from common.voxel_index import pack_ijk
+from common.voxel_index import pack_ijk, unpack_keys
 from services.grid_publisher.grid import GridBuilder, GridSettings, solid_columns
 from services.map_keeper.clearing import STOPPED, THROUGH, ClearingSettings, RangeImage
 from services.map_keeper.keeper import KeeperSettings, MapKeeper
@@ -184,3 +184,44 @@ def test_an_update_without_beam_counts_leaves_every_column_as_before():
     ref_origin, ref = _grid(up, geometric_cue=False)
     assert np.array_equal(origin, ref_origin)
     assert np.array_equal(layers["density_kg_m2"], ref["density_kg_m2"])
+
+
+def _replicate(ratio: float, scans: int = 30) -> tuple[MapKeeper, GridBuilder]:
+    """The keeper's map updates, one per cloud as the service sends them, applied to a grid's store."""
+    rng = np.random.default_rng(3)
+    k = MapKeeper(KeeperSettings(beam_send_ratio=ratio), list(PAPER_CLASSES))
+    b = GridBuilder(GridSettings(robot_height_m=1.0))
+    for s in range(scans):
+        xs = 0.1 * s
+        k.ingest(_cloud(_scan(xs, rng), s, xs))
+        v, evicted = k.take_changes()
+        b.apply(MapUpdate(robot="r1", seq=s, stamp_ns=0, frame_id="world", voxel_size_m=0.1, ijk=v.ijk, hits=v.hits,
+                          density_kg_m2=v.density_kg_m2, density_raised_kg_m2=v.density_raised_kg_m2,
+                          spectral_points=v.spectral_points, density_max_kg_m2=v.density_max_kg_m2,
+                          density_mean_kg_m2=v.density_mean_kg_m2, p_plants=v.p_plants, class_id=v.class_id,
+                          last_seen_ns=v.last_seen_ns, beam_through=v.beam_through, beam_stopped=v.beam_stopped,
+                          evicted_ijk=unpack_keys(evicted), class_names=NAMES))
+    return k, b
+
+
+def test_the_grid_holds_the_keepers_beam_counts_of_voxels_the_beams_crossed_but_no_cloud_hit():
+    """A clearing moves the counts of voxels no return fell in (the tuft's blades the beams passed,
+    the air before the post): they go in the next update, so the grid's permeability is the keeper's
+    (at every change with beam_send_ratio 1; within that ratio of the count by default)."""
+    for ratio in (1.0, 1.25):
+        k, b = _replicate(ratio)
+        v = k.map.everything()
+        keys = pack_ijk(v.ijk)
+        st = b.store
+        assert np.array_equal(st.keys, keys)
+        order = st.index.main_slots
+        through, stopped = st.col("through")[order], st.col("stopped")[order]
+        n_keeper = v.beam_through.astype(np.int64) + v.beam_stopped
+        n_grid = through.astype(np.int64) + stopped
+        crossed = (n_keeper >= 4) & (v.hits > 0)
+        assert crossed.sum() > 50
+        if ratio == 1.0:
+            assert np.array_equal(through, v.beam_through) and np.array_equal(stopped, v.beam_stopped)
+        else:
+            assert (n_grid[crossed] * ratio >= n_keeper[crossed]).all()
+            assert (n_grid <= n_keeper).all()

@@ -59,6 +59,7 @@ class KeeperSettings:
     clear_l_remove: float = -1.0
     clear_every: int = 2  # clear with every n-th cloud's beams (each pass costs ~O(voxels within clear_range_m))
     clear_after_s: float = 1.0  # a voxel hit this recently stays, whatever the misses (porous vegetation churned)
+    beam_send_ratio: float = 1.25  # a tested, unhit voxel is sent when its beam count grew by this factor
 
 
 @dataclass
@@ -86,6 +87,7 @@ class MapKeeper:
                             **self._class_table(self.class_names))
         self.store = MapStore(data_dir, settings.fsync, settings.fsync_interval_s, self.log) if data_dir else None
         self._changed: list[tuple[np.ndarray, np.ndarray, int]] = []  # (keys, slots, map.removals) per cloud
+        self._beams: list[tuple[np.ndarray, np.ndarray]] = []  # (keys, slots) whose beam counts changed, per clearing
         self._evicted: list[np.ndarray] = []
         self._last_evict_ns: int | None = None
         self.latest_stamp_ns = 0
@@ -204,7 +206,11 @@ class MapKeeper:
         img = RangeImage(pts, s)
         main_through, main_stop = img.box_test(*main, box, self.map.voxel_size_m, T)
         side_through, side_stop = img.box_test(*side, box, self.map.voxel_size_m, T)
-        self.map.stopped_in(main_stop, side_stop)  # counted first: the positions stay valid until see_through removes voxels
+        # the tested voxels' keys and slots, taken while the positions are valid (see_through removes voxels)
+        tested_main, tested_side = np.union1d(main_through, main_stop), np.union1d(side_through, side_stop)
+        tested_keys = self.map.keys_at(tested_main, tested_side)
+        tested_slots = self.map.index.slots_at(tested_main, tested_side)
+        self.map.stopped_in(main_stop, side_stop)
         gone = self.map.see_through(main_through, side_through, s.l_miss, s.l_remove,
                                     hit_before_ns=int(cloud.stamp_ns - self.s.clear_after_s * 1e9))
         if len(gone):
@@ -212,7 +218,28 @@ class MapKeeper:
                 self._ack()
             self._evicted.append(gone)
             self.counters.cleared += len(gone)
+            keep = ~find_sorted(gone, tested_keys)[0]
+            tested_keys, tested_slots = tested_keys[keep], tested_slots[keep]
+        self._note_beams(tested_keys, tested_slots)
         return gone
+
+    def _note_beams(self, keys: np.ndarray, slots: np.ndarray) -> None:
+        """Voxels whose beam counts this clearing moved (``keys`` of main then side run, ``slots``): those
+        whose count (through + stopped, +1 per clearing) crossed a step of the geometric ladder
+        ``beam_send_ratio``^k join the next update, so the grid's permeability follows the keeper's
+        (a hit voxel is sent with its cloud anyway). Stateless: the count before this clearing was n − 1."""
+        if not len(keys):
+            return
+        c = self.map._cols
+        n = c["misses"][slots].astype(np.float64) + c["stops"][slots]
+        r = float(self.s.beam_send_ratio)
+        if r > 1.0:
+            step = np.log(r)
+            send = np.floor(np.log(n) / step) != np.floor(np.log(np.maximum(n - 1, 0.5)) / step)
+            keys, slots = keys[send], slots[send]
+        if len(keys):
+            order = np.argsort(keys, kind="stable")  # main and side runs interleave
+            self._beams.append((keys[order], slots[order]))
 
     def note_changed(self, delta: VoxelDelta, slots: np.ndarray) -> None:
         """Remember the voxels of ``delta`` (held in ``slots``, as :meth:`VoxelMap.apply` returned)
@@ -264,21 +291,27 @@ class MapKeeper:
         """Voxels changed since the last call (current state) and keys evicted since then (minus
         those seen again)."""
         batches, self._changed = self._changed, []
+        beams, self._beams = self._beams, []
         ev, self._evicted = self._evicted, []
         # each eviction's keys are sorted and unique already (~40 k once a second at 1.4 M voxels)
         evicted = ev[0] if len(ev) == 1 else np.unique(np.concatenate(ev)) if ev else np.zeros(0, np.int64)
-        gone = self.map.removed_since(batches[0][2]) if len(batches) == 1 else None
+        gone = self.map.removed_since(batches[0][2]) if len(batches) == 1 and len(beams) <= 1 else None
         if gone is not None:
             # one cloud per update (the default): its delta keys are sorted and unique, and the slots
             # of those not evicted since (no cloud came after it to re-insert one) are still theirs,
-            # so no second search of the index (a sizeable share of the CPU: docs/benchmarks.md §8)
+            # so no second search of the index (a sizeable share of the CPU: docs/benchmarks.md §8);
+            # likewise the voxels its clearing tested (present after that clearing's removals)
             keys, slots = batches[0][0], batches[0][1]
-            if len(gone):
+            if beams:
+                keys, first = np.unique(np.concatenate([keys, beams[0][0]]), return_index=True)
+                slots = np.concatenate([slots, beams[0][1]])[first]
+            if len(gone):  # the clearing's removals and any eviction after it
                 keep = ~find_sorted(gone, keys)[0]
                 keys, slots = keys[keep], slots[keep]
             view = self.map.view_of(keys, slots)
         else:
-            changed = np.unique(np.concatenate([b[0] for b in batches])) if batches else np.zeros(0, np.int64)
+            changed = np.concatenate([b[0] for b in batches] + [b[0] for b in beams])
+            changed = np.unique(changed) if len(changed) else np.zeros(0, np.int64)
             view = self.map.lookup(changed, assume_unique=True)
             keys = pack_ijk(view.ijk)  # the present ones among them, sorted
         if len(evicted):

@@ -32,6 +32,10 @@ class Options(ServiceOptions):
     clear_every: int = option(2, "clouds", "clear with every n-th cloud's beams", ge=1)
     clear_after_s: float = option(1.0, "s", "a voxel hit this recently is never cleared (porous vegetation, which "
                                   "keeps returning some beams, would otherwise churn)", ge=0)
+    beam_send_ratio: float = option(1.25, "", "a voxel the clearing tested but no cloud hit is sent in the next map "
+                                    "update when its beam count (through + stopped) grew by this factor since it "
+                                    "was last sent (1: at every change); the grid's permeability then lags the "
+                                    "keeper's by at most that share of beams", ge=1)
     update_every: int = option(1, "clouds", "publish a map update after every n-th cloud", ge=1)
     depth: int = option(64, "clouds", "input FIFO depth (overflow dropped and counted; lossless within max_lag_ms)", ge=1)
     learned_densities: bool = option(False, "", "take the density estimator's confident vegetation densities "
