@@ -113,3 +113,21 @@ def test_a_grid_is_stamped_with_its_newest_map_data_not_the_newer_pose_it_is_cen
     r.drain()
     g = decode(pub.sent[-1][0], Grid)
     assert g.stamp_ns == 9 and unpack_origin(pub.sent[-1][1]) == 900
+
+
+def test_an_update_the_resynced_map_already_holds_leaves_the_queue_empty_for_the_next_build():
+    """After a resync (the keeper's map as of seq 1), the queued seq 1 is skipped as held; it must not
+    count as waiting forever, or every later update would wait for the timer instead of a build."""
+    svc, r, pub = _runner(max_hz=1e6)
+    ground, _, _ = sloped_ground(-4, 4, -4, 4)
+    r.inbox.push("odom_pose", encode(_pose(0.0, 0)), 1)
+    r.inbox.push("map_update", encode(update(ground[:50], 0.0, seq=0)), 100)
+    r.drain()
+    svc._map_seq, svc._after_sync = 1, True  # as a resync from the keeper as of seq 1 leaves it
+    r.inbox.push("map_update", encode(update(ground[50:60], 0.0, seq=1)), 101)
+    r.drain()
+    assert svc.updates_already_held == 1 and svc._map_updates_waiting() == 0
+    before = len(pub.sent)
+    r.inbox.push("map_update", encode(update(ground[60:200], 0.0, seq=2)), 102)
+    r.drain()
+    assert len(pub.sent) == before + 1 and svc.deferred == 0  # built when handled, not left to the timer

@@ -231,9 +231,10 @@ class GridPublisher(Service):
 
     def on_frame(self, input_name: str, frame) -> None:
         if input_name == "map_update":
+            self._map_seen += 1  # taken out of the queue, applied or not (one the map already holds is
+            # skipped: counted too, or _map_updates_waiting saw it waiting for good after a resync)
             if not self._in_sequence(frame):
                 return
-            self._map_seen += 1
             try:
                 self.builder.apply(frame)
             except FrameError:
