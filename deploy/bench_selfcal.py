@@ -9,7 +9,7 @@ segments and estimates, and reports per vegetation class the true and learned de
 vegetation classes the robot drove through (>= 1 m² by the truth), the targets (classes crossed for
 >= 10 m² within 0.2), ``alpha_pred_err_heldout`` {before, after} (mean |predicted − measured| alpha on the
 held-out segments with the table and with the learned densities), ¬Plants unchanged and the learning
-cost per pose (the estimator's own ``learn_ms_p95`` / ``learn_ms_max``).
+cost per pose (the estimator's own ``learn_ms_p95`` / ``learn_ms_max``: its thread's CPU time per pose).
 """
 from __future__ import annotations
 

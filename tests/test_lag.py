@@ -109,7 +109,7 @@ def test_lag_budget_zero_keeps_a_fifo_lossless(spawn, session):
 
 
 def test_stalled_grid_makes_the_scores_stale(spawn, session):
-    proc = spawn("run", "path_scorer", "--opt", "candidates_timeout_s=30", "--opt", "stale_after_ms=400")
+    proc = spawn("run", "path_scorer", "--opt", "candidates_timeout_s=30", "--opt", "stale_after_ms=1500")
     wait_service(session, "path_scorer", timeout=60)
     assert proc.wait_log("kernel_ready", 60), proc.log()  # a first compile would make the first grid old
     got: list[PathScores] = []
@@ -122,12 +122,13 @@ def test_stalled_grid_makes_the_scores_stale(spawn, session):
     pub_cand.put(encode(_candidates(seq=1)))
     assert wait_for(lambda: any(s.candidates_seq == 1 for s in got), 10), proc.log()
     fresh = next(s for s in got if s.candidates_seq == 1)
-    assert not got[0].stale and not fresh.stale and fresh.grid_age_ms < 400, (got[0], fresh)
-    time.sleep(0.6)  # the grid publisher stalls: no new grid, candidates keep coming
+    # stale_after_ms well above a loaded machine's put -> score -> poll -> put -> score (measured ≤ 0.12 s)
+    assert not got[0].stale and not fresh.stale and fresh.grid_age_ms < 1500, (got[0], fresh)
+    time.sleep(1.6)  # the grid publisher stalls: no new grid, candidates keep coming
     pub_cand.put(encode(_candidates(seq=2)))
     assert wait_for(lambda: any(s.candidates_seq == 2 for s in got), 10), proc.log()
     old = next(s for s in got if s.candidates_seq == 2)
-    assert old.stale and old.grid_age_ms >= 600, old
+    assert old.stale and old.grid_age_ms >= 1600, old
     np.testing.assert_allclose(old.alpha, fresh.alpha)  # same grid, same scores: only the flag differs
     # a new grid: fresh again
     pub_grid.put(encode(_grid(seq=1)), attachment=pack_origin(time.time_ns()))

@@ -25,8 +25,12 @@ def up(tmp_path):
     from common.config import ZenohSettings
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
+    # the back-off resets after a child was up stable_after_s: a restart slower than the default 10 s on a
+    # loaded machine would reset it between the two kills of the back-off test
+    cfg = tmp_path / "tta.toml"
+    cfg.write_text("[launch]\nstable_after_s = 120\n")
     proc = Proc(["up", "--services", "relay", "--connect", endpoint, "--log-dir", str(tmp_path / "logs")],
-                env={"TTA_CONFIG": ""})
+                env={"TTA_CONFIG": str(cfg)})
     assert proc.wait_log("tta up: ready", 40), proc.log()
     session = open_session(ZenohSettings(mode="peer", connect=[endpoint]))
     children = psutil.Process(proc.pid).children(recursive=True)

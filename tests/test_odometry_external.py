@@ -87,7 +87,8 @@ def test_source_external_poses_come_from_ext_odometry_with_the_tf_static_lidar(s
         pubs["lidar/scan"].put(encode(LidarScan(robot="r1", seq=k, stamp_ns=ns, frame_id="lidar", points=p,
                                                 intensity=np.ones(len(p), np.float32), point_time_s=ts, ring=ring)))
     st = wait_for(lambda: (s := status_of(session, "lidar_odometry")) and s["extra"]["external_skipped"] == 1 and s, 20)
-    assert st and len(poses) == 5 and len(scans) == 5, (st, len(poses), proc.log())
+    # the status reply (express, real-time priority) can overtake the last scan's outputs still in flight
+    assert st and wait_for(lambda: len(poses) == 5 and len(scans) == 5, 10), (st, len(poses), proc.log())
     for k, pose in enumerate(poses):
         t = k * PERIOD_S
         np.testing.assert_allclose(pose.T_world_lidar, straight(t), atol=1e-6)
@@ -97,4 +98,4 @@ def test_source_external_poses_come_from_ext_odometry_with_the_tf_static_lidar(s
     g = scans[-1].points
     pw = g @ poses[-1].T_world_lidar[:3, :3].T + poses[-1].T_world_lidar[:3, 3]
     assert np.median(np.abs(pw[:, 2])) < 0.25  # the bumpy ground (±0.2 m) at z≈0 under the LiDAR at 1 m
-    assert "reason=no_external_pose" in proc.log()
+    assert proc.wait_log("reason=no_external_pose", 5)

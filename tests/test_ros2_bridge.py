@@ -189,14 +189,16 @@ def test_ros2_bridge_both_edges(spawn, session, style):
     good, bad = _malformed_clouds()
     rng = np.random.default_rng(5)
     garbage = [bytes(rng.integers(0, 256, int(n), dtype=np.uint8)) for n in rng.integers(0, 300, 20)]
-    for payload in [R.serialize(m, R.POINTCLOUD2) for m in bad.values()] + garbage:
+    for i, payload in enumerate([R.serialize(m, R.POINTCLOUD2) for m in bad.values()] + garbage):
         put(key("/points", R.POINTCLOUD2), payload)
-        time.sleep(0.03)  # a driver's pace: the lidar input queue holds 4 scans
+        # paced on the outcome (the lidar input queue holds 4 scans, a driver's depth): a fixed sleep let a
+        # stalled worker take a burst on a loaded machine, and a frame it dropped was never rejected
+        assert wait_for(lambda i=i: (s := status_of(session, "ros2_bridge")) and s["rejected"] >= i + 1, 10), i
     img = R.msg(R.IMAGE, header=R.header(0, "cam"), height=2, width=2, encoding="yuv422", is_bigendian=0, step=4,
                 data=np.zeros(8, np.uint8))
     put(key("/camera/color/image_raw", R.IMAGE), R.serialize(img, R.IMAGE))
     n_bad = len(bad) + len(garbage) + 1
-    wait_for(lambda: (s := status_of(session, "ros2_bridge")) and s["rejected"] >= n_bad, 20)
+    assert wait_for(lambda: (s := status_of(session, "ros2_bridge")) and s["rejected"] >= n_bad, 20)
     st = status_of(session, "ros2_bridge")
     assert st["rejected"] == n_bad and st["dropped"] == 0, st
     reasons = st["extra"]["rejected_by_reason"]

@@ -109,7 +109,7 @@ class DensityEstimatorService(Service):
         if input_name == "cmd_vel":
             self.cutter.command(frame.stamp_ns, float(frame.linear_m_s[0]))
             return
-        t0 = time.perf_counter()
+        t0 = time.thread_time()  # the learning's CPU, not a preemption on a loaded machine
         T = frame.T_world_base if frame.T_world_base is not None else frame.T_world_lidar @ self.T_lidar_base
         raw = self.cutter.pose(frame.stamp_ns, np.array([T[0, 3], T[1, 3], yaw_of(T)]))
         if raw is not None:  # measured once the grid holds the map data of its time (the grid lags the poses)
@@ -118,7 +118,7 @@ class DensityEstimatorService(Service):
             self._segment(self.pending.popleft())  # the latest grid already holds the map data of its time
         while self.pending and (frame.stamp_ns - self.pending[0].t1_ns) * 1e-9 > self.options.grid_wait_s:
             self._segment(self.pending.popleft())
-        self.learn_ms.append((time.perf_counter() - t0) * 1e3)
+        self.learn_ms.append((time.thread_time() - t0) * 1e3)
 
     def _segment(self, raw) -> None:
         est, rp = self.est, self.rp
