@@ -25,13 +25,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--radius", type=float, default=15.0, help="judge cells within this many metres of the robot")
     p.add_argument("--tol", type=float, default=0.2, help="obstacle position tolerance (m)")
     p.add_argument("--all-grids", action="store_true", help="score every grid, not only the last one")
-    p.add_argument("--rebuild", action="store_true",
-                   help="score the last grid the map keeper and grid publisher rebuild offline from the outputs' fusion "
-                        "clouds and poses (deploy/grid_rebuild.py: deterministic, for comparing builds and options)")
-    p.add_argument("--grid-opt", action="append", default=[], metavar="KEY=VALUE",
-                   help="with --rebuild: a grid publisher option (repeatable)")
-    p.add_argument("--keeper-opt", action="append", default=[], metavar="KEY=VALUE",
-                   help="with --rebuild: a map keeper option (repeatable)")
+    from deploy.grid_rebuild import add_rebuild_arguments
+
+    add_rebuild_arguments(p)
 
 
 def frames(path: Path, key: str):
@@ -91,17 +87,9 @@ def main(args: argparse.Namespace) -> int:
 
     grids = None
     if args.rebuild:
-        from common.cli import config_from_args
-        from common.options import coerce_strings
-        from deploy.cmd_run import parse_options
-        from deploy.grid_rebuild import rebuild_last_grid
-        from deploy.service_options import options_model
+        from deploy.grid_rebuild import rebuilt_from_args
 
-        def opts(service: str, pairs: list[str]) -> dict:
-            return coerce_strings(options_model(service), parse_options(pairs))
-
-        g = rebuild_last_grid(Path(args.outputs), config_from_args(args), opts("map_keeper", args.keeper_opt),
-                              opts("grid_publisher", args.grid_opt))
+        g = rebuilt_from_args(args)
         grids = [g] if g is not None else []
     res = score_grids(Path(args.recording), Path(args.outputs), args.robot or "r1", args.radius, args.tol, args.all_grids,
                       grids=grids)

@@ -33,6 +33,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rescore", nargs="*", metavar="KEY=VALUE", default=None,
                    help="judge the paths of the recorded grids re-scored by today's path scorer (its --opt "
                         "options, e.g. veto_kg_m2=none), not the recorded paths/scores")
+    from deploy.grid_rebuild import add_rebuild_arguments
+
+    add_rebuild_arguments(p)  # the grid figures of the rebuilt last grid; the paths stay the recorded ones
 
 
 def _object_cells(truth, desc: dict, ids: list[int], want: str, tol_m: float) -> np.ndarray:
@@ -102,9 +105,10 @@ def rescored(grids: list, options: dict[str, str], cfg=None) -> list:
 
 
 def safety_scores(recording: Path, outputs: Path, robot: str = "r1", tol_m: float = 0.2,
-                  rescore: dict[str, str] | None = None) -> dict:
+                  rescore: dict[str, str] | None = None, last_grid=None) -> dict:
     """The figures of the module docstring for one run (``rescore``: of the grids' paths re-scored
-    with those path scorer options, :func:`rescored`)."""
+    with those path scorer options, :func:`rescored`; ``last_grid``: the grid figures of this Grid
+    instead of the recorded last one, e.g. a rebuild's)."""
     from scipy.ndimage import binary_dilation
 
     from common.frames import RobotProfile
@@ -130,8 +134,8 @@ def safety_scores(recording: Path, outputs: Path, robot: str = "r1", tol_m: floa
              "tall_grass": {o["name"]: _object_cells(truth, desc, o["object_ids"], "plants", tol_m) for o in safety["tall_grass"]},
              "bushes": {o["name"]: _object_cells(truth, desc, o["object_ids"], "plants", tol_m) for o in safety["bushes"]}}
     out: dict = {"grids": len(grids), "scores_published": len(scores)}
-    if grids and est:
-        g = grids[-1]
+    if (grids or last_grid is not None) and est:
+        g = grids[-1] if last_grid is None else last_grid
         T = M.pose_alignment_at(est, truth_poses, g.stamp_ns)
         if T is None:
             out["grid"] = {"reason": "no pose at the grid's stamp"}
@@ -220,7 +224,12 @@ def main(args: argparse.Namespace) -> int:
     from deploy.cmd_run import parse_options
 
     rescore = None if args.rescore is None else parse_options(args.rescore)
-    res = safety_scores(Path(args.recording), Path(args.outputs), args.robot or "r1", args.tol, rescore)
+    last_grid = None
+    if args.rebuild:
+        from deploy.grid_rebuild import rebuilt_from_args
+
+        last_grid = rebuilt_from_args(args)
+    res = safety_scores(Path(args.recording), Path(args.outputs), args.robot or "r1", args.tol, rescore, last_grid)
     grid = res.get("grid", {})
     for name, row in grid.get("solid_green", {}).items():
         print(f"{name:22s} median={row.get('density_median_kg_m2')} kg/m² share>=1000={row.get('share_ge_1000')} "

@@ -50,3 +50,28 @@ def rebuild_last_grid(outputs: Path, cfg: TtaConfig | None = None, keeper_opts: 
         gr.drain()
     keeper.close()
     return decode(grids[-1][0], Grid) if grids else None
+
+
+def add_rebuild_arguments(p) -> None:
+    """``--rebuild``, ``--grid-opt``, ``--keeper-opt`` of the benches that judge a grid (grid-truth, safety)."""
+    p.add_argument("--rebuild", action="store_true",
+                   help="judge the last grid the map keeper and grid publisher rebuild offline from the outputs' fusion "
+                        "clouds and poses (deploy/grid_rebuild.py: deterministic, for comparing builds and options)")
+    p.add_argument("--grid-opt", action="append", default=[], metavar="KEY=VALUE",
+                   help="with --rebuild: a grid publisher option (repeatable)")
+    p.add_argument("--keeper-opt", action="append", default=[], metavar="KEY=VALUE",
+                   help="with --rebuild: a map keeper option (repeatable)")
+
+
+def rebuilt_from_args(args) -> Grid | None:
+    """:func:`rebuild_last_grid` of ``args.outputs`` with the options of :func:`add_rebuild_arguments`."""
+    from common.cli import config_from_args
+    from common.options import coerce_strings
+    from deploy.cmd_run import parse_options
+    from deploy.service_options import options_model
+
+    def opts(service: str, pairs: list[str]) -> dict:
+        return coerce_strings(options_model(service), parse_options(pairs))
+
+    return rebuild_last_grid(Path(args.outputs), config_from_args(args), opts("map_keeper", args.keeper_opt),
+                             opts("grid_publisher", args.grid_opt))

@@ -112,6 +112,9 @@ def test_incremental_layers_equal_the_full_build_for_random_update_sequences(vs,
             seq += 1
             _assert_same(b, robot)
     assert b.ground.fits > 10  # planes were refitted along the way
+    # the neighbours' LiDAR cue took part (rim columns beside solid cores raised above their own density;
+    # with 0.2 m voxels on 0.1 m cells a core's neighbours share its voxels: cores themselves)
+    assert vs > res or (b.world.a["density_kg_m2"] != b.world.a["density_own"]).any()
 
 
 def test_a_build_without_changes_recomputes_nothing_and_a_small_update_only_its_cells():

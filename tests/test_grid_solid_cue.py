@@ -10,7 +10,7 @@ import numpy as np
 from common.config import PAPER_CLASSES
 from common.frames import DensityCloud, MapUpdate
 from common.voxel_index import pack_ijk, unpack_keys
-from services.grid_publisher.grid import GridBuilder, GridSettings, solid_columns
+from services.grid_publisher.grid import GridBuilder, GridSettings, neighbour_solids, solid_columns
 from services.map_keeper.clearing import STOPPED, THROUGH, ClearingSettings, RangeImage
 from services.map_keeper.keeper import KeeperSettings, MapKeeper
 
@@ -225,3 +225,46 @@ def test_the_grid_holds_the_keepers_beam_counts_of_voxels_the_beams_crossed_but_
         else:
             assert (n_grid[crossed] * ratio >= n_keeper[crossed]).all()
             assert (n_grid <= n_keeper).all()
+
+
+def test_a_rim_column_beside_a_solid_core_is_a_solid_and_a_porous_one_or_one_further_off_is_not():
+    # 5 × 5 interior (7 × 7 with the ring): a core at the centre (no evidence: 8 beams suffice),
+    # rim columns beside it with few beams, opaque or porous, and an opaque one two cells off
+    shape = (7, 7)
+    t, p = np.zeros(shape), np.zeros(shape)
+    d = np.full(shape, 250.0, np.float32)
+    cls = np.zeros(shape, np.float32)
+    p[3, 3] = 40.0                     # core: 40 stopped, 1 through
+    t[3, 3] = 1.0
+    p[3, 4], t[3, 4] = 5.0, 0.0        # opaque rim: joins
+    p[2, 3], t[2, 3] = 5.0, 4.0        # porous rim (0.44 through): keeps its density
+    p[3, 2], t[3, 2] = 2.0, 0.0        # too few beams of its own
+    p[3, 5], t[3, 5] = 6.0, 0.0        # opaque but two cells from the core: rims do not spread
+    # (the core's own density, its own cue, comes from the column's reduction: density_own here)
+    out = neighbour_solids(d, cls, t, p, 0.15, 8, 16, 4, 2400.0)
+    want = np.zeros((5, 5), bool)
+    want[2, 3] = True                  # the opaque rim (interior row 2, col 3)
+    assert np.array_equal(out >= 1000.0, want), (out >= 1000.0).astype(int)
+    # a core with spectral evidence needs evidence_min_beams; with 0 there evidence decides
+    cls[3, 3] = 1.0
+    assert neighbour_solids(d, cls, t, p, 0.15, 8, 16, 4, 2400.0)[2, 3] >= 1000.0
+    assert neighbour_solids(d, cls, t, p, 0.15, 8, 0, 4, 2400.0)[2, 3] == 250.0
+    p[3, 3] = 12.0  # 12 stopped: enough without evidence, not with
+    assert not (neighbour_solids(d, cls, t, p, 0.15, 8, 16, 4, 2400.0) >= 1000.0).any()
+    cls[3, 3] = 0.0
+    assert neighbour_solids(d, cls, t, p, 0.15, 8, 16, 4, 2400.0)[2, 3] >= 1000.0
+    d[3, 4] = 3000.0  # a rim denser than a solid keeps its own density
+    assert neighbour_solids(d, cls, t, p, 0.15, 8, 16, 4, 2400.0)[2, 3] == 3000.0
+
+
+def test_the_posts_edge_columns_seen_by_few_beams_join_its_solid_core():
+    up = _update(_drive(spectrum="Grass"))
+    origin, layers = _grid(up)
+    alone_origin, alone = _grid(up, solid_neighbour_min_beams=0)
+    post, post_alone = _post(origin, layers), _post(alone_origin, alone)
+    raised = post["max_height"] > 0.2
+    assert ((post["density_kg_m2"] >= 1000.0) & raised).sum() >= ((post_alone["density_kg_m2"] >= 1000.0) & raised).sum()
+    # the tuft beside it is still light
+    tuft = _tuft(origin, layers)
+    seen = (tuft["known"] > 0) & (tuft["max_height"] > 0.2)
+    assert (tuft["density_kg_m2"][seen] < 1000.0).all()

@@ -40,8 +40,14 @@ from services.grid_publisher.ground_band import (
     tile_bands,
 )
 from services.grid_publisher.ground_refit import GroundRefit
-from services.grid_publisher.kernels import multiset_update_many, reduce_cells
-from services.grid_publisher.layers import GROUND_LAYERS, WorldLayers, empty_layers, terrain_layers
+from services.grid_publisher.kernels import multiset_update_many, neighbour_cue_cells, reduce_cells
+from services.grid_publisher.layers import (
+    GROUND_LAYERS,
+    WorldLayers,
+    empty_layers,
+    hidden_layers,
+    terrain_layers,
+)
 from services.grid_publisher.voxel_store import VoxelStore
 
 
@@ -65,6 +71,9 @@ class GridSettings:
     #: the cue over spectral evidence too, with more stopped beams: a column that stops the beams like a
     #: solid is one whatever its spectrum says (a green-painted post, a tarpaulin; 0: evidence decides)
     solid_evidence_min_beams: int = 16
+    #: a column that stopped at least this many beams itself (at the permeability bound) is a solid when
+    #: its 3 × 3 neighbourhood pooled passes the cue (:func:`neighbour_solids`; 0: off)
+    solid_neighbour_min_beams: int = 4
     #: a column whose lowest voxel lies this far (m) or less above the tile's ground plane counts heights from it
     local_ground_m: float = 0.2
     ground_tol_m: float | None = None  # fixed ground band (m); None: adaptive per tile, see ground_band.tile_bands()
@@ -188,7 +197,8 @@ class GridBuilder:
         arrays) — :meth:`_reduce_numpy` compiled (kernels.reduce_cells: one pass over the pairs
         instead of ~30 numpy passes; tests/test_grid_kernels.py checks them equal)."""
         s, st = self.s, self.store
-        flat = {k: a.reshape(-1) for k, a in empty_layers(1, ncell, s.unknown_kg_m2).items() if k not in GROUND_LAYERS}
+        flat = {k: a.reshape(-1) for k, a in (empty_layers(1, ncell, s.unknown_kg_m2)
+                                              | hidden_layers(1, ncell, s.unknown_kg_m2)).items() if k not in GROUND_LAYERS}
         unclassified = s.unknown_kg_m2 if s.unclassified_kg_m2 is None else s.unclassified_kg_m2
         reduce_cells(np.asarray(cell, np.int64), int(ncell), np.asarray(v, np.int64), np.asarray(h, np.float64),
                       np.asarray(tol, np.float64), st.col("density_up"), st.col("weight"), st.col("p_plants"),
@@ -197,13 +207,15 @@ class GridBuilder:
                       float(s.evidence_prior_points), bool(s.geometric_cue), float(s.solid_max_permeability),
                       int(s.solid_min_beams), int(s.solid_evidence_min_beams), float(s.solid_kg_m2),
                       flat["density_kg_m2"], flat["known"], flat["classified"], flat["max_height"], flat["p_plants"],
-                      flat["class"])
+                      flat["class"], flat["beams_through"], flat["beams_stopped"])
+        flat["density_own"][:] = flat["density_kg_m2"]
         return flat
 
     def _reduce_numpy(self, cell: np.ndarray, ncell: int, v: np.ndarray, h: np.ndarray, tol: np.ndarray) -> dict[str, np.ndarray]:
         """:meth:`_reduce` in numpy: the definition the compiled kernel is checked against."""
         s, st, vs = self.s, self.store, self.store.voxel_size_m
-        flat = {k: a.reshape(-1) for k, a in empty_layers(1, ncell, s.unknown_kg_m2).items() if k not in GROUND_LAYERS}
+        flat = {k: a.reshape(-1) for k, a in (empty_layers(1, ncell, s.unknown_kg_m2)
+                                              | hidden_layers(1, ncell, s.unknown_kg_m2)).items() if k not in GROUND_LAYERS}
         # the column's own ground: where its lowest voxel sits above the tile's plane by up to
         # ``local_ground_m`` (the plane of a 5 m tile runs under a bump, a track's camber, the strip
         # the low beams see thick at close range), heights count from that voxel instead
@@ -243,8 +255,10 @@ class GridBuilder:
         post = (num + k * unclassified) / np.where(has_ev, wsum + k, 1.0)
         flat["density_kg_m2"][has_ob] = np.where(has_ev[has_ob], post[has_ob], unclassified)
         flat["classified"][has_ob & ~has_ev] = 0.0
+        through, stopped = st.col("through")[v[ob]], st.col("stopped")[v[ob]]
+        flat["beams_through"][has_ob] = np.bincount(cell[ob], through.astype(np.float64), ncell)[has_ob]
+        flat["beams_stopped"][has_ob] = np.bincount(cell[ob], stopped.astype(np.float64), ncell)[has_ob]
         if s.geometric_cue:
-            through, stopped = st.col("through")[v[ob]], st.col("stopped")[v[ob]]
             solid = solid_columns(cell[ob], through, stopped, ncell, s.solid_max_permeability, s.solid_min_beams) & has_ob & ~has_ev
             if s.solid_evidence_min_beams > 0:
                 solid |= solid_columns(cell[ob], through, stopped, ncell, s.solid_max_permeability,
@@ -265,6 +279,7 @@ class GridBuilder:
         flat["class"][cell[win]] = st.col("class_id")[v[win]].astype(np.float32)
         gwin = win & ~has_ev[cell]
         flat["p_plants"][cell[gwin]] = pp[gwin]
+        flat["density_own"][:] = flat["density_kg_m2"]
         return flat
 
     # --- the reference: the window from all voxels ----------------------------------------------
@@ -297,12 +312,27 @@ class GridBuilder:
         h = self._height(v, self._ground_at(R, C))
         tkey = self._tile_keys(R, C)
         tol = self._band_of(h, tkey)
-        row, col = R - K[1], C - K[0]
-        inside = (col >= 0) & (col < n) & (row >= 0) & (row < n)
-        flat = self._reduce((row * n + col)[inside], n * n, v[inside], h[inside], tol[inside])
-        for k, a in flat.items():
-            layers[k][:] = a.reshape(n, n)
+        # the window and a one-cell ring round it: the ring's columns enter the neighbours' LiDAR cue
+        m2 = n + 2
+        row, col = R - K[1] + 1, C - K[0] + 1
+        inside = (col >= 0) & (col < m2) & (row >= 0) & (row < m2)
+        flat = self._reduce((row * m2 + col)[inside], m2 * m2, v[inside], h[inside], tol[inside])
+        ringed = {k: a.reshape(m2, m2) for k, a in flat.items()}
+        for k, a in ringed.items():
+            if k in layers:
+                layers[k][:] = a[1:-1, 1:-1]
+        layers["density_kg_m2"][:] = self._neighbour_cue(ringed)
         return origin, layers
+
+    def _neighbour_cue(self, a: dict[str, np.ndarray]) -> np.ndarray:
+        """The density of the interior of ``a``'s (H + 2, W + 2) cell arrays (``density_own``,
+        ``classified``, ``beams_through``, ``beams_stopped``) with :func:`neighbour_solids`."""
+        s = self.s
+        if not (s.geometric_cue and s.solid_neighbour_min_beams > 0):
+            return a["density_own"][1:-1, 1:-1].copy()
+        return neighbour_solids(a["density_own"], a["classified"], a["beams_through"], a["beams_stopped"],
+                                s.solid_max_permeability, s.solid_min_beams, s.solid_evidence_min_beams,
+                                s.solid_neighbour_min_beams, s.solid_kg_m2)
 
     def _band_of(self, h: np.ndarray, tkey: np.ndarray) -> np.ndarray:
         """Ground band per pair from the pairs of whole tiles (see :func:`tile_bands`)."""
@@ -739,9 +769,48 @@ class GridBuilder:
         out = self._reduce(pos[f], len(cells), v, h, tol)
         for k, a in out.items():
             world.a[k].reshape(-1)[cells] = a
+        # the neighbours' cue: every cell within one of a recomputed one, from its 3 × 3 columns
+        # (neighbour_solids compiled for those cells only; the box outside holds no voxels)
+        s = self.s
+        H, W = world.shape
+        a = {k: world.a[k].reshape(-1) for k in ("density_own", "classified", "beams_through", "beams_stopped",
+                                                 "density_kg_m2")}
+        on = s.geometric_cue and s.solid_neighbour_min_beams > 0
+        neighbour_cue_cells(cells.astype(np.int64), H, W, a["density_own"], a["classified"], a["beams_through"],
+                            a["beams_stopped"], a["density_kg_m2"], float(s.solid_max_permeability),
+                            int(s.solid_min_beams), int(s.solid_evidence_min_beams),
+                            int(s.solid_neighbour_min_beams) if on else np.iinfo(np.int32).max, float(s.solid_kg_m2))
         tx0, tx1, ty0, ty1 = self._act
         n_act = (tx1 - tx0 + 1) * (ty1 - ty0 + 1)
         self.cells_recomputed = int(len(cells)) if n_full < n_act else int(world.a["known"].size)
+
+def neighbour_solids(density_own: np.ndarray, classified: np.ndarray, through: np.ndarray, stopped: np.ndarray,
+                     max_permeability: float, min_beams: int, evidence_min_beams: int, own_min_beams: int,
+                     solid_kg_m2: float) -> np.ndarray:
+    """(H, W) densities (kg/m²) of the interior of (H + 2, W + 2) per-cell arrays: ``density_own``
+    (the column alone: Eq. 4 or unclassified, its own LiDAR cue applied), ``classified`` (1: spectral
+    evidence), the beams aimed at the column's raised voxels that went ``through`` / ``stopped``.
+    A column is a *core* solid when it passes the cue alone (stopped ≥ ``min_beams``, or
+    ``evidence_min_beams`` with evidence — 0 there: evidence decides — at most ``max_permeability``
+    through). A column beside a core (8-neighbours) that stopped at least ``own_min_beams`` beams
+    itself at the same permeability bound is a solid too (``solid_kg_m2``, or its own density when
+    higher): an opaque object's rim columns (a person's arms and sides, a post's edge) are reached by
+    too few beams to pass the cue alone. A porous column beside a solid keeps its own density (its
+    permeability is too high); rims do not spread (only a core makes a rim)."""
+    t, p = np.asarray(through, np.float64), np.asarray(stopped, np.float64)
+    H, W = t.shape[0] - 2, t.shape[1] - 2
+    opaque = t <= max_permeability * (t + p)
+    need = np.where(classified > 0.5, evidence_min_beams if evidence_min_beams > 0 else np.inf, min_beams)
+    core = (p >= need) & opaque
+    near = np.zeros((H, W), bool)
+    for i in range(3):
+        for j in range(3):
+            if i != 1 or j != 1:
+                near |= core[i:i + H, j:j + W]
+    rim = near & (p[1:-1, 1:-1] >= own_min_beams) & opaque[1:-1, 1:-1]
+    d = density_own[1:-1, 1:-1]
+    return np.where(rim, np.maximum(d, np.float32(solid_kg_m2)), d).astype(np.float32)
+
 
 def solid_columns(cell: np.ndarray, through: np.ndarray, stopped: np.ndarray, ncell: int, max_permeability: float,
                   min_beams: int) -> np.ndarray:

@@ -113,7 +113,8 @@ def multiset_update_many(old: list[tuple[np.ndarray, ...]], h: np.ndarray, R: np
 @njit(cache=True, nogil=True)
 def reduce_cells(cell, ncell, v, h, tol, d_up, wt, pp, cls, thr, stp, vs, local_ground_m, robot_height_m,
                   unclassified, prior_points, geometric_cue, max_perm, min_beams, ev_min_beams, solid_kg,
-                  density, known, classified, max_height, p_plants, klass):  # pragma: no cover - compiled
+                  density, known, classified, max_height, p_plants, klass, beams_through,
+                  beams_stopped):  # pragma: no cover - compiled
     """GridBuilder._reduce_numpy in one pass over the pairs and one over the cells (the same
     float32 / float64 arithmetic; sums in pair order, as np.bincount; last write wins, as numpy)."""
     n = len(cell)
@@ -172,6 +173,8 @@ def reduce_cells(cell, ncell, v, h, tol, d_up, wt, pp, cls, thr, stp, vs, local_
         else:
             density[c] = np.float32(unclassified)
             classified[c] = 0.0
+        beams_through[c] = np.float32(tsum[c])
+        beams_stopped[c] = np.float32(psum[c])
         if geometric_cue:
             t, p = tsum[c], psum[c]
             solid = (not he) and (p >= min_beams) and (t <= max_perm * (t + p))
@@ -203,6 +206,47 @@ def reduce_cells(cell, ncell, v, h, tol, d_up, wt, pp, cls, thr, stp, vs, local_
                 p_plants[c] = pp[v[q]]
 
 
+@njit(cache=True, nogil=True)
+def neighbour_cue_cells(cells, H, W, density_own, classified, thr, stp, density, max_perm, min_beams, ev_min_beams,
+                        own_min_beams, solid_kg):  # pragma: no cover - compiled
+    """grid.neighbour_solids on the flat (H × W) box arrays, for the cells within one of ``cells``
+    (flat indices) only: their ``density`` from ``density_own`` and the 3 × 3 cue, in place."""
+    seen = np.zeros(H * W, np.bool_)
+    for q in range(len(cells)):
+        r0, c0 = cells[q] // W, cells[q] % W
+        for dr in range(-1, 2):
+            for dc in range(-1, 2):
+                r, c = r0 + dr, c0 + dc
+                if r < 0 or r >= H or c < 0 or c >= W:
+                    continue
+                x = r * W + c
+                if seen[x]:
+                    continue
+                seen[x] = True
+                d = density_own[x]
+                t, p = np.float64(thr[x]), np.float64(stp[x])
+                rim = False
+                if p >= own_min_beams and t <= max_perm * (t + p):
+                    for er in range(-1, 2):
+                        for ec in range(-1, 2):
+                            rr, cc = r + er, c + ec
+                            if (er == 0 and ec == 0) or rr < 0 or rr >= H or cc < 0 or cc >= W:
+                                continue
+                            y = rr * W + cc
+                            ty, py = np.float64(thr[y]), np.float64(stp[y])
+                            if classified[y] > 0.5:
+                                if ev_min_beams <= 0 or py < ev_min_beams:
+                                    continue
+                            elif py < min_beams:
+                                continue
+                            if ty <= max_perm * (ty + py):
+                                rim = True
+                if rim:
+                    density[x] = max(d, np.float32(solid_kg))
+                else:
+                    density[x] = d
+
+
 def warm_up() -> None:
     """Compile (or load from numba's cache) the kernels with the types the builder calls them with."""
     e = np.zeros(0)
@@ -214,4 +258,5 @@ def warm_up() -> None:
     f32, z = np.zeros(1, np.float32), np.zeros(1, np.int64)
     reduce_cells(z, 1, z, np.zeros(1), np.zeros(1), f32, f32, f32, np.zeros(1, np.uint8), np.zeros(1, np.uint32),
                  np.zeros(1, np.uint32), 0.1, 0.2, 1.0, 250.0, 8.0, True, 0.15, 8, 16, 2400.0,
-                 f32.copy(), f32.copy(), f32.copy(), f32.copy(), f32.copy(), f32.copy())
+                 f32.copy(), f32.copy(), f32.copy(), f32.copy(), f32.copy(), f32.copy(), f32.copy(), f32.copy())
+    neighbour_cue_cells(z, 1, 1, f32, f32, f32, f32, f32.copy(), 0.15, 8, 16, 4, 2400.0)

@@ -17,6 +17,16 @@ import numpy as np
 LAYERS = ("density_kg_m2", "known", "classified", "ground_z", "slope_deg", "step_m", "max_height", "p_plants", "class")
 #: the layers from the ground model, not from the column's voxels
 GROUND_LAYERS = ("ground_z", "slope_deg", "step_m")
+#: per-cell state the builder keeps beside the layers and never publishes: the density from the
+#: column alone (before its neighbours' LiDAR cue, kg/m²) and the beams aimed at its voxels above the
+#: ground band that went through / stopped in them (the cue's input, pooled over 3 × 3 cells)
+HIDDEN_LAYERS = ("density_own", "beams_through", "beams_stopped")
+
+
+def hidden_layers(rows: int, cols: int, unknown_kg_m2: float) -> dict[str, np.ndarray]:
+    """:data:`HIDDEN_LAYERS` of cells that have seen nothing."""
+    return {"density_own": np.full((rows, cols), unknown_kg_m2, np.float32),
+            "beams_through": np.zeros((rows, cols), np.float32), "beams_stopped": np.zeros((rows, cols), np.float32)}
 
 
 def terrain_layers(ground_z_ring: np.ndarray, resolution_m: float) -> dict[str, np.ndarray]:
@@ -63,7 +73,7 @@ class WorldLayers:
     def __init__(self, unknown_kg_m2: float):
         self.unknown = unknown_kg_m2
         self.r0 = self.c0 = 0
-        self.a = empty_layers(0, 0, unknown_kg_m2)
+        self.a = empty_layers(0, 0, unknown_kg_m2) | hidden_layers(0, 0, unknown_kg_m2)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -73,7 +83,7 @@ class WorldLayers:
         """New box [rmin − margin, rmax + margin] × [cmin − margin, cmax + margin]; the overlap is kept."""
         r0, c0 = rmin - margin, cmin - margin
         H, W = rmax - rmin + 1 + 2 * margin, cmax - cmin + 1 + 2 * margin
-        new = self._copy_into(empty_layers(H, W, self.unknown), r0, c0)
+        new = self._copy_into(empty_layers(H, W, self.unknown) | hidden_layers(H, W, self.unknown), r0, c0)
         self.a, self.r0, self.c0 = new, r0, c0
 
     def _copy_into(self, dst: dict[str, np.ndarray], r0: int, c0: int) -> dict[str, np.ndarray]:
@@ -95,6 +105,7 @@ class WorldLayers:
         return np.where(ok, r * W + c, -1)
 
     def crop(self, R0: int, C0: int, n: int, names: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
-        """The n × n cells from world cell (R0, C0): every layer held here, or ``names`` only."""
-        dst = empty_layers(n, n, self.unknown)
-        return self._copy_into({k: dst[k] for k in (names or self.a)}, R0, C0)
+        """The n × n cells from world cell (R0, C0): every published layer (:data:`LAYERS`), or ``names`` only."""
+        dst = empty_layers(n, n, self.unknown) | hidden_layers(n, n, self.unknown)
+        return self._copy_into({k: dst[k] for k in (names or LAYERS)}, R0, C0)
+

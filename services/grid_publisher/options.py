@@ -38,6 +38,11 @@ class Options(ServiceOptions):
                                            "whatever its spectrum says (a green-painted post, a tarpaulin: the "
                                            "spectrum can be fooled, an opaque surface is not porous; 0: the "
                                            "spectral evidence decides)", ge=0)
+    solid_neighbour_min_beams: int = option(4, "beams", "a column that stopped at least this many beams itself, at "
+                                            "most solid_max_permeability through, is a solid too when its 3 × 3 "
+                                            "neighbourhood's columns together pass the cue (the rim columns of a "
+                                            "person, a post or a tarpaulin, which few beams reach; 0: each column "
+                                            "alone)", ge=0)
     robot_height_m: float | None = option(None, "m", "voxels wholly above this height over the ground do not count "
                                           "(none: robot_profile.height_m)", gt=0)
     ground_tol_m: float | None = option(None, "m", "fixed ground band (none: adaptive per tile)", ge=0)
