@@ -77,7 +77,7 @@ def _reobserved(b: GridBuilder, sel: np.ndarray, seq: int, hits_add: int = 1, **
 def test_incremental_layers_equal_the_full_build_for_random_update_sequences(vs, res, min_hits, tol):
     rng = np.random.default_rng(int(vs * 100) + min_hits)
     s = GridSettings(size_m=8.0, resolution_m=res, robot_height_m=1.0, unknown_kg_m2=250.0, ground_tol_m=tol,
-                     min_hits=min_hits, ground_refit_s=0.0,
+                     min_hits=min_hits, ground_refit_s=0.0, solid_core_min_beams=8,  # rims from the random counts
                      ground=GroundSettings(tile_m=2.0, min_columns=15, refit_change=0.02))
     b = GridBuilder(s)
     world = _field(rng, -6, 6, -6, 6, vs)

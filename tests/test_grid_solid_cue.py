@@ -241,20 +241,23 @@ def test_a_rim_column_beside_a_solid_core_is_a_solid_and_a_porous_one_or_one_fur
     p[3, 2], t[3, 2] = 2.0, 0.0        # too few beams of its own
     p[3, 5], t[3, 5] = 6.0, 0.0        # opaque but two cells from the core: rims do not spread
     # (the core's own density, its own cue, comes from the column's reduction: density_own here)
-    out = neighbour_solids(d, cls, t, p, 0.15, 8, 16, 4, 2400.0)
+    out = neighbour_solids(d, cls, t, p, 0.15, 8, 16, 4, 32, 2400.0)
     want = np.zeros((5, 5), bool)
     want[2, 3] = True                  # the opaque rim (interior row 2, col 3)
     assert np.array_equal(out >= 1000.0, want), (out >= 1000.0).astype(int)
     # a core with spectral evidence needs evidence_min_beams; with 0 there evidence decides
     cls[3, 3] = 1.0
-    assert neighbour_solids(d, cls, t, p, 0.15, 8, 16, 4, 2400.0)[2, 3] >= 1000.0
-    assert neighbour_solids(d, cls, t, p, 0.15, 8, 0, 4, 2400.0)[2, 3] == 250.0
+    assert neighbour_solids(d, cls, t, p, 0.15, 8, 16, 4, 32, 2400.0)[2, 3] >= 1000.0
+    assert neighbour_solids(d, cls, t, p, 0.15, 8, 0, 4, 32, 2400.0)[2, 3] == 250.0
+    p[3, 3] = 20.0  # 20 stopped: a core with evidence, but not seen well enough to make a rim
+    assert not (neighbour_solids(d, cls, t, p, 0.15, 8, 16, 4, 32, 2400.0) >= 1000.0).any()
+    assert neighbour_solids(d, cls, t, p, 0.15, 8, 16, 4, 16, 2400.0)[2, 3] >= 1000.0
     p[3, 3] = 12.0  # 12 stopped: enough without evidence, not with
-    assert not (neighbour_solids(d, cls, t, p, 0.15, 8, 16, 4, 2400.0) >= 1000.0).any()
+    assert not (neighbour_solids(d, cls, t, p, 0.15, 8, 16, 4, 8, 2400.0) >= 1000.0).any()
     cls[3, 3] = 0.0
-    assert neighbour_solids(d, cls, t, p, 0.15, 8, 16, 4, 2400.0)[2, 3] >= 1000.0
+    assert neighbour_solids(d, cls, t, p, 0.15, 8, 16, 4, 8, 2400.0)[2, 3] >= 1000.0
     d[3, 4] = 3000.0  # a rim denser than a solid keeps its own density
-    assert neighbour_solids(d, cls, t, p, 0.15, 8, 16, 4, 2400.0)[2, 3] == 3000.0
+    assert neighbour_solids(d, cls, t, p, 0.15, 8, 16, 4, 8, 2400.0)[2, 3] == 3000.0
 
 
 def test_the_posts_edge_columns_seen_by_few_beams_join_its_solid_core():

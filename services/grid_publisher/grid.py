@@ -74,6 +74,7 @@ class GridSettings:
     #: a column that stopped at least this many beams itself (at the permeability bound) is a solid when
     #: its 3 × 3 neighbourhood pooled passes the cue (:func:`neighbour_solids`; 0: off)
     solid_neighbour_min_beams: int = 4
+    solid_core_min_beams: int = 64  # ... when that neighbour stopped at least this many (a surface seen well)
     #: a column whose lowest voxel lies this far (m) or less above the tile's ground plane counts heights from it
     local_ground_m: float = 0.2
     ground_tol_m: float | None = None  # fixed ground band (m); None: adaptive per tile, see ground_band.tile_bands()
@@ -332,7 +333,7 @@ class GridBuilder:
             return a["density_own"][1:-1, 1:-1].copy()
         return neighbour_solids(a["density_own"], a["classified"], a["beams_through"], a["beams_stopped"],
                                 s.solid_max_permeability, s.solid_min_beams, s.solid_evidence_min_beams,
-                                s.solid_neighbour_min_beams, s.solid_kg_m2)
+                                s.solid_neighbour_min_beams, s.solid_core_min_beams, s.solid_kg_m2)
 
     def _band_of(self, h: np.ndarray, tkey: np.ndarray) -> np.ndarray:
         """Ground band per pair from the pairs of whole tiles (see :func:`tile_bands`)."""
@@ -779,20 +780,22 @@ class GridBuilder:
         neighbour_cue_cells(cells.astype(np.int64), H, W, a["density_own"], a["classified"], a["beams_through"],
                             a["beams_stopped"], a["density_kg_m2"], float(s.solid_max_permeability),
                             int(s.solid_min_beams), int(s.solid_evidence_min_beams),
-                            int(s.solid_neighbour_min_beams) if on else np.iinfo(np.int32).max, float(s.solid_kg_m2))
+                            int(s.solid_neighbour_min_beams) if on else np.iinfo(np.int32).max,
+                            int(s.solid_core_min_beams), float(s.solid_kg_m2))
         tx0, tx1, ty0, ty1 = self._act
         n_act = (tx1 - tx0 + 1) * (ty1 - ty0 + 1)
         self.cells_recomputed = int(len(cells)) if n_full < n_act else int(world.a["known"].size)
 
 def neighbour_solids(density_own: np.ndarray, classified: np.ndarray, through: np.ndarray, stopped: np.ndarray,
                      max_permeability: float, min_beams: int, evidence_min_beams: int, own_min_beams: int,
-                     solid_kg_m2: float) -> np.ndarray:
+                     core_min_beams: int, solid_kg_m2: float) -> np.ndarray:
     """(H, W) densities (kg/m²) of the interior of (H + 2, W + 2) per-cell arrays: ``density_own``
     (the column alone: Eq. 4 or unclassified, its own LiDAR cue applied), ``classified`` (1: spectral
     evidence), the beams aimed at the column's raised voxels that went ``through`` / ``stopped``.
     A column is a *core* solid when it passes the cue alone (stopped ≥ ``min_beams``, or
     ``evidence_min_beams`` with evidence — 0 there: evidence decides — at most ``max_permeability``
-    through). A column beside a core (8-neighbours) that stopped at least ``own_min_beams`` beams
+    through) and stopped at least ``core_min_beams`` (a surface seen well: the park's false cores, bushes
+    opaque to the simulator's LiDAR, mostly stopped fewer). A column beside a core (8-neighbours) that stopped at least ``own_min_beams`` beams
     itself at the same permeability bound is a solid too (``solid_kg_m2``, or its own density when
     higher): an opaque object's rim columns (a person's arms and sides, a post's edge) are reached by
     too few beams to pass the cue alone. A porous column beside a solid keeps its own density (its
@@ -801,7 +804,7 @@ def neighbour_solids(density_own: np.ndarray, classified: np.ndarray, through: n
     H, W = t.shape[0] - 2, t.shape[1] - 2
     opaque = t <= max_permeability * (t + p)
     need = np.where(classified > 0.5, evidence_min_beams if evidence_min_beams > 0 else np.inf, min_beams)
-    core = (p >= need) & opaque
+    core = (p >= np.maximum(need, core_min_beams)) & opaque
     near = np.zeros((H, W), bool)
     for i in range(3):
         for j in range(3):

@@ -208,7 +208,7 @@ def reduce_cells(cell, ncell, v, h, tol, d_up, wt, pp, cls, thr, stp, vs, local_
 
 @njit(cache=True, nogil=True)
 def neighbour_cue_cells(cells, H, W, density_own, classified, thr, stp, density, max_perm, min_beams, ev_min_beams,
-                        own_min_beams, solid_kg):  # pragma: no cover - compiled
+                        own_min_beams, core_min_beams, solid_kg):  # pragma: no cover - compiled
     """grid.neighbour_solids on the flat (H × W) box arrays, for the cells within one of ``cells``
     (flat indices) only: their ``density`` from ``density_own`` and the 3 × 3 cue, in place."""
     seen = np.zeros(H * W, np.bool_)
@@ -234,6 +234,8 @@ def neighbour_cue_cells(cells, H, W, density_own, classified, thr, stp, density,
                                 continue
                             y = rr * W + cc
                             ty, py = np.float64(thr[y]), np.float64(stp[y])
+                            if py < core_min_beams:
+                                continue
                             if classified[y] > 0.5:
                                 if ev_min_beams <= 0 or py < ev_min_beams:
                                     continue
@@ -259,4 +261,4 @@ def warm_up() -> None:
     reduce_cells(z, 1, z, np.zeros(1), np.zeros(1), f32, f32, f32, np.zeros(1, np.uint8), np.zeros(1, np.uint32),
                  np.zeros(1, np.uint32), 0.1, 0.2, 1.0, 250.0, 8.0, True, 0.15, 8, 16, 2400.0,
                  f32.copy(), f32.copy(), f32.copy(), f32.copy(), f32.copy(), f32.copy(), f32.copy(), f32.copy())
-    neighbour_cue_cells(z, 1, 1, f32, f32, f32, f32, f32.copy(), 0.15, 8, 16, 4, 2400.0)
+    neighbour_cue_cells(z, 1, 1, f32, f32, f32, f32, f32.copy(), 0.15, 8, 16, 4, 32, 2400.0)

@@ -43,6 +43,9 @@ class Options(ServiceOptions):
                                             "neighbourhood's columns together pass the cue (the rim columns of a "
                                             "person, a post or a tarpaulin, which few beams reach; 0: each column "
                                             "alone)", ge=0)
+    solid_core_min_beams: int = option(64, "beams", "... when that neighbour, passing the cue alone, stopped at least "
+                                       "this many beams (a surface seen well; fewer made rims round the bushes that "
+                                       "stop the beams like solids)", ge=0)
     robot_height_m: float | None = option(None, "m", "voxels wholly above this height over the ground do not count "
                                           "(none: robot_profile.height_m)", gt=0)
     ground_tol_m: float | None = option(None, "m", "fixed ground band (none: adaptive per tile)", ge=0)
