@@ -72,9 +72,9 @@ class GridSettings:
     #: solid is one whatever its spectrum says (a green-painted post, a tarpaulin; 0: evidence decides)
     solid_evidence_min_beams: int = 16
     #: a column that stopped at least this many beams itself (at the permeability bound) is a solid when
-    #: its 3 × 3 neighbourhood pooled passes the cue (:func:`neighbour_solids`; 0: off)
+    #: an 8-neighbour passes the cue alone (:func:`neighbour_solids`; 0: off) ...
     solid_neighbour_min_beams: int = 4
-    solid_core_min_beams: int = 64  # ... when that neighbour stopped at least this many (a surface seen well)
+    solid_core_min_beams: int = 64  # ... with at least this many stopped beams (a surface seen well)
     #: a column whose lowest voxel lies this far (m) or less above the tile's ground plane counts heights from it
     local_ground_m: float = 0.2
     ground_tol_m: float | None = None  # fixed ground band (m); None: adaptive per tile, see ground_band.tile_bands()

@@ -230,8 +230,7 @@ class MapKeeper:
         (a hit voxel is sent with its cloud anyway). Stateless: the count before this clearing was n − 1."""
         if not len(keys):
             return
-        c = self.map._cols
-        n = c["misses"][slots].astype(np.float64) + c["stops"][slots]
+        n = self.map.beam_counts(slots)
         r = float(self.s.beam_send_ratio)
         if r > 1.0:
             step = np.log(r)

@@ -347,6 +347,10 @@ class VoxelMap:
         if len(slots):
             count_stops(slots, self._cols["stops"])
 
+    def beam_counts(self, slots: np.ndarray) -> np.ndarray:
+        """Beams aimed at the voxels in ``slots`` so far, through + stopped (float64)."""
+        return self._cols["misses"][slots].astype(np.float64) + self._cols["stops"][slots]
+
     def remove(self, keys: np.ndarray) -> np.ndarray:
         """Remove ``keys`` (those present); returns the keys removed."""
         keys = np.asarray(keys, np.int64)
