@@ -60,14 +60,14 @@ class LidarOdometryService(Service):
         self.imu = UpBuffer() if o.imu else None  # ext/imu: its own subscriber (setup), every sample kept
         self.gyro = GyroBuffer() if o.imu and o.gyro != "off" else None  # its rates, in the LiDAR frame
         self._gyro_logged = False
-        self.imu_rejected = 0
+        #: inputs taken in the transport's thread (setup): frames handled / refused per input
+        self.side_received: dict[str, int] = {"imu": 0, "external": 0}
+        self.side_rejected: dict[str, int] = {"imu": 0, "external": 0}
         self.inputs["scan"] = Input("lidar_scan", LidarScan, mode="fifo", depth=o.depth)
         if o.source == "external":  # its own subscriber (setup), every sample kept: poses are interpolated
             self.external = PoseBuffer()
             self._external_schema = ExternalOdometry if o.external_input == "ext_odometry" else Pose
-        self.external_received = self.external_rejected = 0
-        self._external_sub = None
-        self._imu_sub = None  # the IMU frame's rotation in base_link (from calib/extrinsics when it names it)
+        self._subs: list = []  # the IMU frame's rotation in base_link (from calib/extrinsics when it names it)
         self.imu_frame, self.R_base_imu = "", np.eye(3)
         self.extrinsics_from = "robot_profile"
         self._extr: Extrinsics | None = None
@@ -167,41 +167,34 @@ class LidarOdometryService(Service):
 
     def setup(self) -> None:
         self.warm_in_background(warm_up)  # the compiled per-point passes
-        if self.imu is not None:  # in the transport's thread: a scan needs the sample of its own time,
-            # and through the worker's round-robin queue the 100 Hz samples fell behind the 10 Hz scans
-            self._imu_sub = self.session.declare_subscriber(
-                self.keys.topic("ext_imu"), zenoh.handlers.Callback(self._on_imu, indirect=False))
-        if self.options.source == "external":  # likewise: a scan handled before the poses of its own time
-            # were (the worker's round-robin, or a scan queued while it warmed up) was skipped for no pose
-            self._external_sub = self.session.declare_subscriber(
-                self.keys.topic(self.options.external_input),
-                zenoh.handlers.Callback(self._on_external, indirect=False))
+        # in the transport's thread: a scan needs the samples of its own time, and through the worker's
+        # round-robin queue the 100 Hz IMU fell behind the 10 Hz scans, and a scan queued beside the poses
+        # published before it was handled first and skipped for no pose
+        if self.imu is not None:
+            self._side_input("imu", "ext_imu", ImuSample, self._imu)
+        if self.options.source == "external":
+            self._side_input("external", self.options.external_input, self._external_schema, self._external_pose)
+
+    def _side_input(self, name: str, topic: str, schema, handle) -> None:
+        """Subscribe ``topic`` with a callback that decodes each sample as ``schema`` and hands it to
+        ``handle`` at once; a refused one is counted (``side_rejected[name]``) and logged, never raised."""
+        def cb(sample) -> None:
+            try:
+                handle(decode(sample.payload.to_bytes(), schema, robot=self.cfg.robot))
+                self.side_received[name] += 1
+            except FrameError as e:
+                n = self.side_rejected[name] = self.side_rejected[name] + 1
+                if n == 1 or n % 1000 == 0:
+                    self.log.warning("rejected service=%s input=%s schema=%s field=%s reason=%s total=%d", self.name,
+                                     name, e.schema, e.field, e.reason, n)
+
+        self._subs.append(self.session.declare_subscriber(self.keys.topic(topic),
+                                                          zenoh.handlers.Callback(cb, indirect=False)))
 
     def close(self) -> None:
-        for sub in (self._imu_sub, self._external_sub):
-            if sub is not None:
-                sub.undeclare()
-        self._imu_sub = self._external_sub = None
-
-    def _on_external(self, sample) -> None:
-        try:
-            self._external_pose(decode(sample.payload.to_bytes(), self._external_schema, robot=self.cfg.robot))
-            self.external_received += 1
-        except FrameError as e:
-            self.external_rejected += 1
-            if self.external_rejected == 1 or self.external_rejected % 1000 == 0:
-                self.log.warning("rejected service=%s input=external schema=%s field=%s reason=%s total=%d", self.name,
-                                 e.schema, e.field, e.reason, self.external_rejected)
-
-    def _on_imu(self, sample) -> None:
-        try:
-            frame = decode(sample.payload.to_bytes(), ImuSample, robot=self.cfg.robot)
-            self._imu(frame)
-        except FrameError as e:
-            self.imu_rejected += 1
-            if self.imu_rejected == 1 or self.imu_rejected % 1000 == 0:
-                self.log.warning("rejected service=%s input=imu schema=%s field=%s reason=%s total=%d", self.name,
-                                 e.schema, e.field, e.reason, self.imu_rejected)
+        for sub in self._subs:
+            sub.undeclare()
+        self._subs = []
 
     def _imu(self, frame: ImuSample) -> None:
         up = imu_up(frame.orientation_xyzw, frame.accel_m_s2)
@@ -311,8 +304,9 @@ class LidarOdometryService(Service):
                 "state_errors": self.state_errors, "source": self.options.source, "extrinsics": self.extrinsics_from,
                 "imu_samples": len(self.imu) if self.imu is not None else None,
                 "gyro_scans": self.odometry.gyro_used, "gyro_bias_deg_s": round(float(np.degrees(self.odometry.yaw.bias_rad_s)), 5),
-                "imu_rejected": self.imu_rejected, "external_skipped": self.external_skipped,
-                "external_received": self.external_received, "external_rejected": self.external_rejected}
+                "imu_rejected": self.side_rejected["imu"], "external_skipped": self.external_skipped,
+                "external_received": self.side_received["external"],
+                "external_rejected": self.side_rejected["external"]}
 
 
 def make_service(cfg: TtaConfig, options: dict | None = None) -> LidarOdometryService:
