@@ -256,14 +256,13 @@ class GridBuilder:
         post = (num + k * unclassified) / np.where(has_ev, wsum + k, 1.0)
         flat["density_kg_m2"][has_ob] = np.where(has_ev[has_ob], post[has_ob], unclassified)
         flat["classified"][has_ob & ~has_ev] = 0.0
-        through, stopped = st.col("through")[v[ob]], st.col("stopped")[v[ob]]
-        flat["beams_through"][has_ob] = np.bincount(cell[ob], through.astype(np.float64), ncell)[has_ob]
-        flat["beams_stopped"][has_ob] = np.bincount(cell[ob], stopped.astype(np.float64), ncell)[has_ob]
+        t = np.bincount(cell[ob], st.col("through")[v[ob]].astype(np.float64), ncell)
+        p = np.bincount(cell[ob], st.col("stopped")[v[ob]].astype(np.float64), ncell)
+        flat["beams_through"][has_ob], flat["beams_stopped"][has_ob] = t[has_ob], p[has_ob]
         if s.geometric_cue:
-            solid = solid_columns(cell[ob], through, stopped, ncell, s.solid_max_permeability, s.solid_min_beams) & has_ob & ~has_ev
+            solid = stops_like_a_solid(t, p, s.solid_max_permeability, s.solid_min_beams) & has_ob & ~has_ev
             if s.solid_evidence_min_beams > 0:
-                solid |= solid_columns(cell[ob], through, stopped, ncell, s.solid_max_permeability,
-                                       s.solid_evidence_min_beams) & has_ev
+                solid |= stops_like_a_solid(t, p, s.solid_max_permeability, s.solid_evidence_min_beams) & has_ev
             flat["density_kg_m2"][solid] = np.maximum(flat["density_kg_m2"][solid], s.solid_kg_m2)
         top = np.full(ncell, -np.inf, np.float32)
         np.maximum.at(top, cell[ob], (h[ob] + 0.5 * vs).astype(np.float32))
@@ -802,15 +801,14 @@ def neighbour_solids(density_own: np.ndarray, classified: np.ndarray, through: n
     permeability is too high); rims do not spread (only a core makes a rim)."""
     t, p = np.asarray(through, np.float64), np.asarray(stopped, np.float64)
     H, W = t.shape[0] - 2, t.shape[1] - 2
-    opaque = t <= max_permeability * (t + p)
     need = np.where(classified > 0.5, evidence_min_beams if evidence_min_beams > 0 else np.inf, min_beams)
-    core = (p >= np.maximum(need, core_min_beams)) & opaque
+    core = stops_like_a_solid(t, p, max_permeability, np.maximum(need, core_min_beams))
     near = np.zeros((H, W), bool)
     for i in range(3):
         for j in range(3):
             if i != 1 or j != 1:
                 near |= core[i:i + H, j:j + W]
-    rim = near & (p[1:-1, 1:-1] >= own_min_beams) & opaque[1:-1, 1:-1]
+    rim = near & stops_like_a_solid(t[1:-1, 1:-1], p[1:-1, 1:-1], max_permeability, own_min_beams)
     d = density_own[1:-1, 1:-1]
     return np.where(rim, np.maximum(d, np.float32(solid_kg_m2)), d).astype(np.float32)
 
@@ -825,4 +823,10 @@ def solid_columns(cell: np.ndarray, through: np.ndarray, stopped: np.ndarray, nc
     stops nearly all of those that reach it."""
     t = np.bincount(cell, np.asarray(through, np.float64), ncell)
     p = np.bincount(cell, np.asarray(stopped, np.float64), ncell)
-    return (p >= min_beams) & (t <= max_permeability * (t + p))
+    return stops_like_a_solid(t, p, max_permeability, min_beams)
+
+
+def stops_like_a_solid(through: np.ndarray, stopped: np.ndarray, max_permeability: float, min_beams) -> np.ndarray:
+    """The LiDAR cue on pooled beam counts: at least ``min_beams`` (per element allowed) stopped and at
+    most ``max_permeability`` of them through."""
+    return (stopped >= min_beams) & (through <= max_permeability * (through + stopped))
