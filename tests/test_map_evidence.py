@@ -72,3 +72,23 @@ def test_map_updates_carry_the_evidence_and_nan_for_unclassified_voxels():
     order = np.argsort(pack_ijk(back.ijk))
     assert back.density_kg_m2[order][0] == 2400.0 and np.isnan(back.density_kg_m2[order][1])
     assert back.as_of_seq == -1 and back.schema_id == "tta.MapUpdate/2"
+
+
+def test_a_new_density_for_a_class_resends_every_voxel_with_evidence_on_it():
+    """Learned d_m (reprice): the voxels with evidence on the changed class go out again at once, priced
+    anew, not only when seen again; a voxel without that evidence does not."""
+    k = MapKeeper(KeeperSettings(clearing=False), list(PAPER_CLASSES))
+    grass, post, lidar_only = (1.05, 1.05, 0.55), (3.05, 1.05, 0.55), (5.05, 1.05, 0.55)
+    k.ingest(_cloud([grass] * 4, _one_hot("Grass"), True, seq=0))
+    k.ingest(_cloud([post] * 4, _one_hot("Obstacle"), True, seq=1))
+    k.ingest(_cloud([lidar_only] * 3, _one_hot("Grass"), False, seq=2))
+    k.take_changes()
+    assert len(k.take_changes()[0]) == 0  # nothing pending
+    d = k.map.class_density_kg_m2.copy()
+    assert k.reprice(d) == 0  # the same table: nothing to send
+    d[NAMES.index("Grass")] = 45.0
+    assert k.reprice(d) == 1
+    view, evicted = k.take_changes()
+    assert len(evicted) == 0 and view.ijk.tolist() == [list(np.floor(np.array(grass) / 0.1).astype(int))]
+    assert view.density_kg_m2[0] == 45.0 and view.density_raised_kg_m2[0] == 45.0
+    assert k.map.everything().density_kg_m2.tolist().count(2400.0) == 1  # the post kept its density

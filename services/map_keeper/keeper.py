@@ -245,6 +245,21 @@ class MapKeeper:
         for the next :meth:`take_changes`."""
         self._changed.append((delta.keys, slots, self.map.removals))
 
+    def reprice(self, density_kg_m2: np.ndarray) -> int:
+        """Take ``density_kg_m2`` (C,) as the classes' d_m in Eq. 4 and queue for the next
+        :meth:`take_changes` every voxel whose density that moves (spectral evidence on a changed
+        class): a replica built from the updates (the grid publisher's) then prices the voxels it
+        already holds anew, not only those seen again. Returns how many were queued."""
+        new = np.asarray(density_kg_m2, np.float32)
+        changed = new != self.map.class_density_kg_m2
+        if not changed.any():
+            return 0
+        self.map.class_density_kg_m2 = new
+        keys, slots = self.map.with_evidence_on(changed)
+        if len(keys):
+            self._changed.append((keys, slots, self.map.removals))
+        return len(keys)
+
     def _ack(self) -> None:
         self.counters.acknowledged += self.unacked
         self.unacked = 0
@@ -309,8 +324,8 @@ class MapKeeper:
                 keys, slots = keys[keep], slots[keep]
             view = self.map.view_of(keys, slots)
         else:
-            changed = np.concatenate([b[0] for b in batches] + [b[0] for b in beams])
-            changed = np.unique(changed) if len(changed) else np.zeros(0, np.int64)
+            parts = [b[0] for b in batches] + [b[0] for b in beams]
+            changed = np.unique(np.concatenate(parts)) if parts else np.zeros(0, np.int64)
             view = self.map.lookup(changed, assume_unique=True)
             keys = pack_ijk(view.ijk)  # the present ones among them, sorted
         if len(evicted):

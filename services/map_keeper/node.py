@@ -89,8 +89,9 @@ class MapKeeperService(Service):
             self._publish_changes()
 
     def _learned(self, est: DensityEstimate) -> None:
-        """Confident estimates of Plants classes replace their d_m in the voxels' Eq. 4 (evaluated when a
-        voxel is next published); every other class keeps its configured density, never lower."""
+        """Confident estimates of Plants classes replace their d_m in the voxels' Eq. 4; every voxel
+        with evidence on a changed class goes out again with the next update (:meth:`MapKeeper.reprice`).
+        Every other class keeps its configured density, never lower."""
         k = self.keeper
         table = {c.name: c.density_kg_m2 for c in self.cfg.classes}
         plants = {c.name for c in self.cfg.classes if c.macro == "Plants"}
@@ -99,10 +100,11 @@ class MapKeeperService(Service):
         cur = k.map.class_density_kg_m2
         new = np.array([got.get(n, table.get(n, float(cur[i]))) for i, n in enumerate(k.class_names)], np.float32)
         if not np.array_equal(new, cur):
-            k.map.class_density_kg_m2 = new
+            repriced = k.reprice(new)  # re-sent with the next update (the next tick at the latest)
+            self._since_update += bool(repriced)
             self.learned_updates += 1
-            self.log.info("densities_learned service=%s %s", self.name,
-                          " ".join(f"{n}={v:.2f}" for n, v in zip(k.class_names, new, strict=True) if n in got))
+            self.log.info("densities_learned service=%s %s voxels_repriced=%d", self.name,
+                          " ".join(f"{n}={v:.2f}" for n, v in zip(k.class_names, new, strict=True) if n in got), repriced)
 
     def on_tick(self) -> None:
         self.keeper.tick()

@@ -230,6 +230,13 @@ class VoxelMap:
         self.index.merge()
         return self.index.main_slots
 
+    def with_evidence_on(self, classes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(keys, slots), sorted by key, of the voxels with a class score on any of ``classes`` (C,)
+        bool: those whose Eq. 4 density a change of those classes' d_m moves."""
+        keys, slots = self.keys, self.slots
+        on = (self._cols["class_score"][slots][:, np.asarray(classes, bool)] > 0).any(axis=1)
+        return keys[on], slots[on]
+
     # sizes ------------------------------------------------------------------------------------
     def __len__(self) -> int:
         return len(self.index)
