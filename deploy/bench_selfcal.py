@@ -302,7 +302,7 @@ def main(args: argparse.Namespace) -> int:
         r = run_pipeline(recording, out, endpoint=endpoint, robot=cfg.robot,
                          services=[*PIPELINE, "density_estimator"], record_path=rec_path,
                          feed=LockstepFeeder(recording, cfg.robot),
-                         record_topics=["density_segments", "density_estimate"], service_options=options,
+                         record_topics=["density_segments", "density_estimate", "odom_pose"], service_options=options,
                          observe_topics=["density_segments"], progress=False, drain_idle_s=3.0)
     except RuntimeError as e:
         log.error("%s", e)

@@ -130,6 +130,29 @@ def test_footprint_areas_and_segment_cutter():
 
 
 
+def test_measured_speed_is_not_inflated_by_pose_jitter_and_follows_turns():
+    """Over 1 s segments of 10 Hz poses with 2 cm of jitter, the sum of every step reads ~+1.8 % fast (a
+    density ~15 % low at alpha 0.88); the 0.5 s chords stay within 0.5 %, straight or on a 3 m turn."""
+    from services.density_estimator.segments import path_length
+
+    rng = np.random.default_rng(4)
+    t = np.arange(11) * 100_000_000
+    for radius in (np.inf, 3.0):
+        chords, steps = [], []
+        for _ in range(400):
+            s = 1.5 * t * 1e-9
+            xy = (np.column_stack([s, np.zeros_like(s)]) if np.isinf(radius)
+                  else radius * np.column_stack([np.sin(s / radius), 1 - np.cos(s / radius)]))
+            noisy = xy + rng.normal(0, 0.02, xy.shape)
+            chords.append(path_length(t, noisy, 0.5) / 1.5)
+            steps.append(np.linalg.norm(np.diff(noisy, axis=0), axis=1).sum() / 1.5)
+        assert abs(np.mean(chords) - 1) < 0.005, radius
+        assert np.mean(steps) - 1 > 0.012  # what the sum of every step would have measured
+    cut = SegmentCutter(1.0)
+    cut.command(0, 1.5)
+    seg = next(s for k in range(12) if (s := cut.pose(k * 100_000_000, np.array([0.15 * k + 0.02 * (k % 2), 0.0, 0.0]))))
+    assert seg.length_m == pytest.approx(1.5) and seg.v_meas_m_s == pytest.approx(1.5)  # the zig-zag is not driven
+
 def test_footprint_areas_borrow_neighbouring_evidence():
     """An unclassified raised column takes the class mix of the columns with evidence within the radius."""
     n = 40

@@ -11,7 +11,8 @@
   farther away; docs/selfcal.md "Borrowed evidence"); with none there, or denser than ``fill_max_kg_m2``
   (a column the grid's geometric cue calls solid), it stays ``other``.
 - :class:`SegmentCutter`: accumulates (time, T_world_base) poses and the commanded forward speed and
-  cuts a segment every ``segment_s`` seconds: measured speed = path length of the body positions / time.
+  cuts a segment every ``segment_s`` seconds: measured speed = path length of the body positions (over
+  0.5 s chords, :func:`path_length`) / time.
 
 Frames: body poses ``T_world_base`` (world, metres, radians); grid cells (r, c) as common.frames.Grid.
 """
@@ -139,12 +140,27 @@ class RawSegment:
     cmd_change: float
 
 
+def path_length(stamps_ns: np.ndarray, xy: np.ndarray, chord_s: float) -> float:
+    """Length (m) of the path through positions ``xy`` (M, 2) at ``stamps_ns`` (M,): the sum of the
+    chords between the poses ``chord_s`` apart (and the last). Not the sum of every step: the
+    odometry's pose jitter (~1-2 cm at 10 Hz) adds to every step's length, about +1 % of a 1.5 m/s
+    drive over 0.15 m steps, which reads as a density ~10 % low; over 0.5 s chords it is under 0.1 %,
+    and a chord shortens a 3 m radius turn by ~0.3 % only (docs/selfcal.md, "Measured speed")."""
+    t = (np.asarray(stamps_ns, np.int64) - int(stamps_ns[0])) * 1e-9
+    k = np.floor(t / max(chord_s, 1e-9) + 1e-9).astype(np.int64)
+    pick = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])  # the first pose of every chord_s slice ...
+    if pick[-1] != len(t) - 1:
+        pick = np.r_[pick, len(t) - 1]  # ... and the last
+    return float(np.linalg.norm(np.diff(np.asarray(xy, np.float64)[pick], axis=0), axis=1).sum())
+
+
 class SegmentCutter:
     """Cuts the drive into segments of ``segment_s`` seconds (module docstring). A pose gap longer than
-    ``max_gap_s`` (lost odometry, a restart) drops the segment under way."""
+    ``max_gap_s`` (lost odometry, a restart) drops the segment under way; the measured speed is the
+    :func:`path_length` over ``chord_s`` chords / time."""
 
-    def __init__(self, segment_s: float = 1.0, max_gap_s: float = 0.5):
-        self.segment_s, self.max_gap_s = float(segment_s), float(max_gap_s)
+    def __init__(self, segment_s: float = 1.0, max_gap_s: float = 0.5, chord_s: float = 0.5):
+        self.segment_s, self.max_gap_s, self.chord_s = float(segment_s), float(max_gap_s), float(chord_s)
         self._t: list[int] = []
         self._p: list[np.ndarray] = []
         self._cmd: list[tuple[int, float]] = []  # (stamp, forward speed), sorted
@@ -180,7 +196,7 @@ class SegmentCutter:
         t = np.array(self._t, np.int64)
         P = np.stack(self._p)
         self._t, self._p = [self._t[-1]], [self._p[-1]]
-        length = float(np.linalg.norm(np.diff(P[:, :2], axis=0), axis=1).sum())
+        length = path_length(t, P[:, :2], self.chord_s)
         dt = (t[-1] - t[0]) * 1e-9
         # the command over [t0, t1): sampled at the pose stamps of the intervals
         cmd = self.cmd_at(t[:-1])
