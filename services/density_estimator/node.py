@@ -57,7 +57,7 @@ class DensityEstimatorService(Service):
             alpha_max=o.alpha_max, max_other_frac=o.max_other_frac)
         self.est = DensityEstimator(names, [c.density_kg_m2 for c in cfg.classes],
                                     [c.macro == PLANTS for c in cfg.classes], settings)
-        self.cutter = SegmentCutter(o.segment_s)
+        self.cutter = SegmentCutter(o.segment_s, chord_s=o.speed_chord_s)
         self.rp = cfg.robot_profile
         self.T_lidar_base = np.linalg.inv(cfg.robot_profile.T_base_lidar())
         self.grid: Grid | None = None

@@ -10,6 +10,8 @@ class Options(ServiceOptions):
     reset: bool = option(False, "", "start from the class table, ignoring (and then overwriting) a saved estimate")
     freeze: bool = option(False, "", "keep the current estimate: measure and publish segments, learn nothing")
     segment_s: float = option(1.0, "s", "length of a drive segment", gt=0)
+    speed_chord_s: float = option(0.5, "s", "the measured path length sums chords between poses this far apart, not every "
+                                  "step (pose jitter makes every step longer; docs/selfcal.md, Measured speed; 0: every step)", ge=0)
     holdout_every: int = option(0, "segments", "keep every n-th usable segment aside to test predictions (0: none)", ge=0)
     prior_sd_kg_m2: float = option(40.0, "kg/m²", "prior standard deviation of every vegetation class's density", gt=0)
     meas_sd_kg: float = option(6.0, "kg", "noise of one segment's -m_R ln(alpha)", gt=0)

@@ -145,13 +145,16 @@ def path_length(stamps_ns: np.ndarray, xy: np.ndarray, chord_s: float) -> float:
     chords between the poses ``chord_s`` apart (and the last). Not the sum of every step: the
     odometry's pose jitter (~1-2 cm at 10 Hz) adds to every step's length, about +1 % of a 1.5 m/s
     drive over 0.15 m steps, which reads as a density ~10 % low; over 0.5 s chords it is under 0.1 %,
-    and a chord shortens a 3 m radius turn by ~0.3 % only (docs/selfcal.md, "Measured speed")."""
-    t = (np.asarray(stamps_ns, np.int64) - int(stamps_ns[0])) * 1e-9
-    k = np.floor(t / max(chord_s, 1e-9) + 1e-9).astype(np.int64)
-    pick = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])  # the first pose of every chord_s slice ...
-    if pick[-1] != len(t) - 1:
-        pick = np.r_[pick, len(t) - 1]  # ... and the last
-    return float(np.linalg.norm(np.diff(np.asarray(xy, np.float64)[pick], axis=0), axis=1).sum())
+    and a chord shortens a 3 m radius turn by ~0.3 % only (docs/selfcal.md, "Measured speed"). 0: every step."""
+    xy = np.asarray(xy, np.float64)
+    if chord_s > 0:
+        t = (np.asarray(stamps_ns, np.int64) - int(stamps_ns[0])) * 1e-9
+        k = np.floor(t / chord_s + 1e-9).astype(np.int64)
+        pick = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])  # the first pose of every chord_s slice ...
+        if pick[-1] != len(t) - 1:
+            pick = np.r_[pick, len(t) - 1]  # ... and the last
+        xy = xy[pick]
+    return float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum())
 
 
 class SegmentCutter:
