@@ -266,6 +266,21 @@ def test_map_keeper_hook_takes_only_confident_vegetation_densities():
     got = svc.keeper.map.class_density_kg_m2
     assert got[G] == 37.0 and got[V] == 20.0 and got[CLASS_NAMES.index("Obstacle")] == 2400.0
     assert svc.learned_updates == 1
+    # a voxel already sent with grass evidence goes out again (at the next tick) with the new price
+    from common.frames import DensityCloud
+    p = np.zeros((1, n), np.float32)
+    p[0, G] = 1.0
+    svc.keeper.ingest(DensityCloud(robot="r1", seq=0, stamp_ns=2, frame_id="world", points=np.array([[1.05, 1.05, 0.55]], np.float32),
+                                   density_kg_m2=np.array([37.0], np.float32), class_prob=p, class_names=list(CLASS_NAMES),
+                                   index=np.zeros(1, np.float32), in_fov=np.ones(1, bool), T_world_lidar=np.eye(4)))
+    svc.keeper.take_changes()
+    svc._since_update = 0
+    d[G] = 44.0
+    svc.on_frame("density", DensityEstimate(robot="r1", seq=1, stamp_ns=3, frame_id="world", class_names=list(CLASS_NAMES),
+                                            density_kg_m2=d, sd_kg_m2=np.zeros(n), table_kg_m2=TABLE, area_m2=np.zeros(n),
+                                            confident=conf))
+    view, _ = svc.keeper.take_changes()
+    assert svc._since_update == 1 and len(view) == 1 and view.density_kg_m2[0] == 44.0
 
 
 def test_bench_selfcal_kind_table():
