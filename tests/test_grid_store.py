@@ -105,7 +105,7 @@ def test_the_buffered_store_equals_a_dictionary_over_random_updates_evictions_an
 
 
 def test_the_voxels_of_a_few_ground_tiles_are_found_by_key_ranges_exactly():
-    """GroundRefit.tile_ijk (key-range lookup, for refitting a few tiles) holds every voxel whose
+    """GroundRefit.tile_slots (key-range lookup, for refitting a few tiles) holds every voxel whose
     centre lies in the tiles, in key order, as a filter over the whole map does."""
     from services.grid_publisher.grid import GridBuilder, GridSettings
     from services.grid_publisher.ground import GroundSettings, lowest_of_sorted
@@ -118,12 +118,25 @@ def test_the_voxels_of_a_few_ground_tiles_are_found_by_key_ranges_exactly():
     every = b.store.col("ijk_")[b.store.key_order()]
     tx, ty = b.ground.tile_of((every[:, 0] + 0.5) * 0.1, (every[:, 1] + 0.5) * 0.1)
     for tiles in ({(0, 0)}, {(-5, 3), (-5, 4), (2, -1)}, {(x, y) for x in range(-6, 6) for y in (-1, 0)}):
-        got = b.refit.tile_ijk(tiles)
+        got = b.store.col("ijk_")[b.refit.tile_slots(tiles)]
         gx, gy = b.ground.tile_of((got[:, 0] + 0.5) * 0.1, (got[:, 1] + 0.5) * 0.1)
         mine = np.array([(x, y) in tiles for x, y in zip(gx.tolist(), gy.tolist(), strict=True)], bool)
         want = np.array([(x, y) in tiles for x, y in zip(tx.tolist(), ty.tolist(), strict=True)], bool)
         np.testing.assert_array_equal(got[mine], every[want])  # same voxels, same (key) order
         assert len(lowest_of_sorted(got[mine])) == len(lowest_of_sorted(every[want]))
+
+
+def test_a_columns_ground_is_its_lowest_voxel_with_enough_returns_else_its_lowest():
+    """lowest_reliable_of_sorted: a lone return under the surface (1 hit) is skipped where the column
+    has a voxel with min_hits; a column of single returns keeps its lowest."""
+    from services.grid_publisher.ground import lowest_reliable_of_sorted
+
+    ijk = np.array([[0, 0, -3], [0, 0, -2], [0, 0, 5], [0, 1, 4], [0, 1, 6], [1, 0, 0]])  # key order
+    hits = np.array([1, 7, 9, 1, 1, 3])
+    assert lowest_reliable_of_sorted(ijk, hits, 2).tolist() == [1, 3, 5]
+    assert lowest_reliable_of_sorted(ijk, hits, 1).tolist() == [0, 3, 5]
+    assert lowest_reliable_of_sorted(ijk, hits, 8).tolist() == [2, 3, 5]
+    assert lowest_reliable_of_sorted(ijk[:0], hits[:0], 2).tolist() == []
 
 
 def test_prune_forgets_far_voxels_as_an_eviction_and_the_grid_stays_exact():

@@ -117,7 +117,7 @@ class GridBuilder:
 
     def apply(self, up: MapUpdate) -> None:
         n_before = len(self.store)
-        changed = self.store.apply(up, min_hits=self.s.min_hits)
+        changed = self.store.apply(up, min_hits=self.s.min_hits, ground_hits=self.s.ground.min_hits)
         if changed is None:
             self.refit.everything()
             self._rebuild = True
@@ -130,7 +130,7 @@ class GridBuilder:
         if n_before and not len(self.store):
             self._rebuild = True
         if len(changed):
-            self.refit.touched(self.store.last_presence_ijk)  # the planes are fitted from the voxels present
+            self.refit.touched(self.store.last_presence_ijk)  # the planes are fitted from these voxels
 
     def prune(self, center_xy: np.ndarray, radius_m: float) -> int:
         """Forget the voxels whose centre lies farther than ``radius_m`` (horizontal, metres) from

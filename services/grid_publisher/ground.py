@@ -1,7 +1,8 @@
 """Ground model: one RANSAC plane per square tile of the world (:func:`fit_plane`), docs/design.md §1.6.
 
 Per tile (default 5 m × 5 m, world frame, metres) the plane is fitted on the *lowest* voxel centre
-of every (x, y) column in the tile, so canopies and walls do not pull the plane up; a plane whose
+of every (x, y) column in the tile (the lowest with ``min_hits`` returns, where the column has one:
+:func:`lowest_reliable_of_sorted`), so canopies and walls do not pull the plane up; a plane whose
 normal leans more than ``max_slope_deg`` from vertical is refused. Tiles with fewer than
 ``min_columns`` columns (or a refused plane) borrow the plane of the nearest fitted tile within
 ``borrow_rings`` tiles, else use a level plane at the 10th percentile of their lowest points. So
@@ -26,6 +27,9 @@ class GroundSettings:
     borrow_rings: int = 2
     seed: int = 0
     refit_change: float = 0.1       # a dirty tile is refitted when its column count changed by this fraction
+    #: a column's ground point is its lowest voxel with at least this many returns (hits), else its lowest
+    #: (lowest_reliable_of_sorted): a lone return of range noise below the surface is not the ground
+    min_hits: int = 2
 
 
 def lowest_per_column(ijk: np.ndarray) -> np.ndarray:
@@ -47,6 +51,20 @@ def lowest_of_sorted(ijk: np.ndarray) -> np.ndarray:
     first = np.ones(len(ijk), bool)
     first[1:] = (ijk[1:, 0] != ijk[:-1, 0]) | (ijk[1:, 1] != ijk[:-1, 1])
     return np.flatnonzero(first)
+
+
+def lowest_reliable_of_sorted(ijk: np.ndarray, hits: np.ndarray, min_hits: int) -> np.ndarray:
+    """Index of the ground voxel of every (i, j) column of voxels in key order: the lowest one with at
+    least ``min_hits`` hits, or the column's lowest when none has that many (a column seen once, far
+    away). The planes were 2-3 cm low on the park scenes without it: range noise puts a lone return
+    just below the surface into the voxel under it (docs/benchmarks.md §9.1, "Reliable ground")."""
+    first = lowest_of_sorted(ijk)
+    if min_hits <= 1 or not len(first):
+        return first
+    n = len(ijk)
+    pos = np.where(np.asarray(hits) >= min_hits, np.arange(n), n)
+    best = np.minimum.reduceat(pos, first)  # the first reliable voxel of each column's run, n if none
+    return np.where(best < n, best, first)
 
 
 def percentile10(z: np.ndarray) -> float:

@@ -3,7 +3,9 @@
 The grid builder reports the voxels that came or went (:meth:`GroundRefit.touched`: their tiles
 become dirty) or that everything changed (:meth:`GroundRefit.everything`); before each build
 :meth:`GroundRefit.run` refits tiles never seen at once and the other dirty tiles a few per build,
-from the lowest voxel of every column of those tiles, found in the voxel store by key ranges.
+from the ground voxel of every column of those tiles (its lowest with the ground's ``min_hits``
+returns, else its lowest: :func:`services.grid_publisher.ground.lowest_reliable_of_sorted`), found in
+the voxel store by key ranges.
 """
 from __future__ import annotations
 
@@ -14,7 +16,7 @@ import numpy as np
 
 from common.sorted_keys import concat_ranges
 from common.voxel_index import BIAS, pack_ijk
-from services.grid_publisher.ground import GroundModel, lowest_of_sorted
+from services.grid_publisher.ground import GroundModel, lowest_reliable_of_sorted
 from services.grid_publisher.ground_band import TILE_KEY
 from services.grid_publisher.voxel_store import VoxelStore
 
@@ -68,9 +70,14 @@ class GroundRefit:
         ux = (u + TILE_KEY // 2) // TILE_KEY
         self.dirty = (self.dirty or set()) | set(zip(ux.tolist(), (u - ux * TILE_KEY).tolist(), strict=True))
 
-    def _all_ijk(self) -> np.ndarray:
-        """Every voxel's ijk in key order (O(map): for a refit of every tile)."""
-        return self.store.col("ijk_")[self.store.key_order()]
+    def _all_slots(self) -> np.ndarray:
+        """Every voxel's slot in key order (O(map): for a refit of every tile)."""
+        return self.store.key_order()
+
+    def _ground_points(self, slots: np.ndarray) -> np.ndarray:
+        """(M, 3) ijk of the ground voxel of every column among the voxels ``slots`` (key order)."""
+        ijk = self.store.col("ijk_")[slots]
+        return ijk[lowest_reliable_of_sorted(ijk, self.store.col("hits")[slots], self.ground.s.min_hits)]
 
     def run(self, robot_xy: np.ndarray | None = None) -> None:
         """Refit ground planes: tiles never seen at once; the other dirty tiles every
@@ -80,8 +87,7 @@ class GroundRefit:
         others, and that build's wait was the pipeline's latency tail; docs/benchmarks.md §9.)"""
         vs = self.store.voxel_size_m
         if self.all_dirty:
-            ijk = self._all_ijk()
-            low = ijk[lowest_of_sorted(ijk)]
+            low = self._ground_points(self._all_slots())
             self.ground.refit((low + 0.5) * vs, None)
             self.all_dirty = False
             self.dirty, self.queue, self.queued_at = set(), set(), {}
@@ -90,7 +96,7 @@ class GroundRefit:
         dirty = self.dirty or set()
         new_tiles = {t for t in dirty if t not in self.ground.level}
         if new_tiles:  # tiles never seen get a plane at once
-            self._refit_tiles(self.tile_ijk(new_tiles), new_tiles)
+            self._refit_tiles(self.tile_slots(new_tiles), new_tiles)
             dirty -= new_tiles
             self.queue -= new_tiles
             for k in new_tiles:
@@ -107,13 +113,13 @@ class GroundRefit:
         if not self.queue:
             return
         tiles = set(due_tiles(self.queue, self.queued_at, robot_xy, int(self.refit_tiles), self.ground.s.tile_m))
-        self._refit_tiles(self.tile_ijk(tiles), tiles)
+        self._refit_tiles(self.tile_slots(tiles), tiles)
         self.queue -= tiles
         for k in tiles:
             self.queued_at.pop(k, None)
 
-    def tile_ijk(self, tiles: set[tuple[int, int]]) -> np.ndarray:
-        """The voxels (ijk, key order) whose centres lie in ``tiles``, found by key ranges — one
+    def tile_slots(self, tiles: set[tuple[int, int]]) -> np.ndarray:
+        """The voxels (slots, key order) whose centres lie in ``tiles``, found by key ranges — one
         (i, j0..j1) run per voxel row i of each tile — so a refit of a few tiles costs O(their
         voxels · log map), not O(map). (In the 10 Hz pipeline the O(map) gather of every voxel for
         each refit was a large share of the grid publisher's CPU; docs/benchmarks.md §9.) Voxels of neighbouring tiles that
@@ -121,7 +127,7 @@ class GroundRefit:
         vs = self.store.voxel_size_m
         t = self.ground.s.tile_m
         if not tiles:
-            return np.zeros((0, 3), np.int32)
+            return np.zeros(0, np.int64)
         ti = np.array(sorted(tiles), np.int64).reshape(-1, 2)
         # voxel index ranges whose centres (i + 0.5)·vs can fall in each tile (per tile, as floats)
         i0 = np.array([math.floor(tx * t / vs) - 1 for tx in ti[:, 0].tolist()], np.int64)
@@ -143,10 +149,11 @@ class GroundRefit:
         lo_a, hi_a = np.column_stack([ri[first], A[first]]), np.column_stack([ri[first], top[last]])
         k_lo = pack_ijk(np.column_stack([lo_a, np.full(len(lo_a), -BIAS)]))
         k_hi = pack_ijk(np.column_stack([hi_a, np.full(len(hi_a), BIAS - 1)]))
-        return self.store.col("ijk_")[self.store.range_slots(k_lo, k_hi)]
+        return self.store.range_slots(k_lo, k_hi)
 
-    def _refit_tiles(self, ijk: np.ndarray, tiles: set[tuple[int, int]]) -> None:
+    def _refit_tiles(self, slots: np.ndarray, tiles: set[tuple[int, int]]) -> None:
         vs = self.store.voxel_size_m
+        ijk = self.store.col("ijk_")[slots]
         tx, ty = self.ground.tile_of((ijk[:, 0] + 0.5) * vs, (ijk[:, 1] + 0.5) * vs)
         dirty = np.array(sorted(tiles), np.int64).reshape(-1, 2)
         x0, y0 = dirty.min(axis=0)
@@ -156,6 +163,5 @@ class GroundRefit:
         ok = (ix >= 0) & (ix < lut.shape[0]) & (iy >= 0) & (iy < lut.shape[1])
         m = np.zeros(len(ijk), bool)
         m[ok] = lut[ix[ok], iy[ok]]
-        sub = ijk[m]
-        low = sub[lowest_of_sorted(sub)]
+        low = self._ground_points(slots[m])
         self.ground.refit((low + 0.5) * vs, tiles)

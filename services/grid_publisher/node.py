@@ -97,7 +97,7 @@ class GridPublisher(Service):
         self.unknown = o.unknown_kg_m2
         self.max_window_cells = o.max_window_cells
         self.idle_republish_s = o.idle_republish_s
-        settings = settings_from(o, GridSettings, ground=GroundSettings(tile_m=o.tile_m))
+        settings = settings_from(o, GridSettings, ground=GroundSettings(tile_m=o.tile_m, min_hits=o.ground_min_hits))
         self.builder = GridBuilder(settings)
         rp = cfg.robot_profile
         self.footprint = FootprintTrail(settings.resolution_m, rp.length_m, rp.width_m) if o.footprint_clearing else None

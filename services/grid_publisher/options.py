@@ -1,7 +1,7 @@
 """Options of ``tta run grid_publisher`` (``--opt key=value`` or ``[services.grid_publisher]``).
 
 Options that are fields of :class:`~services.grid_publisher.grid.GridSettings` land there through
-:func:`common.options.settings_from` (``tile_m`` in its ``ground``); the others are the service shell's.
+:func:`common.options.settings_from` (``tile_m`` and ``ground_min_hits`` in its ``ground``); the others are the service shell's.
 """
 from __future__ import annotations
 
@@ -53,6 +53,8 @@ class Options(ServiceOptions):
                                    "plane counts heights from that voxel (0: from the plane)", ge=0)
     min_hits: int = option(1, "hits", "voxels hit fewer times are ignored", ge=1)
     tile_m: float = option(5.0, "m", "edge of the ground-plane tiles", gt=0)
+    ground_min_hits: int = option(2, "returns", "a column's ground point is its lowest voxel with at least this many "
+                                  "returns, else its lowest (a lone return of range noise below the surface is not the ground)", ge=1)
     max_window_cells: int = option(4_000_000, "cells", "largest window a grid query may ask for", ge=1)
     keep_radius_m: float = option(65.0, "m", "the local map copy is pruned to this radius around the robot "
                                   "(at least 0.75 × size_m + 2 × tile_m)", gt=0)

@@ -166,14 +166,14 @@ class VoxelStore:
         """(M, 3) int32 voxel indices, in key order."""
         return self.ijk_
 
-    def apply(self, up: MapUpdate, min_hits: int = 1) -> np.ndarray | None:
+    def apply(self, up: MapUpdate, min_hits: int = 1, ground_hits: int = 1) -> np.ndarray | None:
         """Apply one update; returns the (M, 3) ijk of the voxels that can change a cell (None =
         everything changed): new and evicted ones, and re-observed ones whose ``_CELL_FIELDS`` or
         ``min_hits`` membership changed, or whose beam counts (``_BEAM_FIELDS``) changed while they
         hold no raised evidence (the only voxels whose beams a cell reads). A map update lists every voxel a cloud hit, and most of
         them (docs/benchmarks.md §9) changed only their hits count, last-seen time and mean density,
-        which no layer reads. ``last_presence_ijk`` is the (M, 3) ijk of the voxels inserted or evicted (what
-        the ground planes are fitted from); ``last_membership_ijk`` the (M, 3) ijk of the voxels
+        which no layer reads. ``last_presence_ijk`` is the (M, 3) ijk of the voxels inserted or evicted,
+        and of those whose hits crossed ``ground_hits`` (what the ground planes are fitted from); ``last_membership_ijk`` the (M, 3) ijk of the voxels
         that entered (sign +1 in ``last_membership_sign``) or left (−1) the set of voxels with at
         least ``min_hits`` hits (inserted, evicted, hits crossing it).
         Raises FrameError for indices beyond ±2^20 voxels."""
@@ -230,10 +230,13 @@ class VoxelStore:
         found = am | inb
         slot = np.where(am, ms_at, ix.side_slots[bt] if len(ix.side_keys) else 0)
         differs = np.zeros(len(new_keys), bool)  # re-observed voxels whose grid-relevant state changed
+        crossed = np.zeros((0, 3), np.int32)
         if found.any():  # re-observed voxels: overwritten in place
             s = slot[found]
             vf = {f: v[found] for f, v in vals.items()}  # once per field, for the comparison and the write
             flip = (A["hits"][s] >= min_hits) != (vf["hits"] >= min_hits)
+            if ground_hits > 1:  # a column's ground voxel may change (GroundSettings.min_hits)
+                crossed = vf["ijk_"][(A["hits"][s] >= ground_hits) != (vf["hits"] >= ground_hits)]
             member.append(vf["ijk_"][flip].astype(np.int64))
             sign.append(np.where(vf["hits"][flip] >= min_hits, 1, -1).astype(np.int8))
             d = flip.copy()
@@ -272,7 +275,8 @@ class VoxelStore:
             self.compact()
         self.last_membership_ijk = np.concatenate(member)
         self.last_membership_sign = np.concatenate(sign)
-        self.last_presence_ijk = np.concatenate([vals["ijk_"][fresh].astype(np.int64), up.evicted_ijk.astype(np.int64)])
+        self.last_presence_ijk = np.concatenate([vals["ijk_"][fresh].astype(np.int64), up.evicted_ijk.astype(np.int64),
+                                                 crossed.astype(np.int64)])
         if everything:
             return None
         return np.concatenate([vals["ijk_"][fresh | differs].astype(np.int64), up.evicted_ijk.astype(np.int64)])
