@@ -177,7 +177,9 @@ def test_deskewing_a_fast_turn_reduces_the_rotation_error(scene):
     err_on = max(errors(r, t)[1] for r, t in on[8:])
     err_off = max(errors(r, t)[1] for r, t in off[8:])
     assert err_on < 0.5 * err_off, f"deskew on {err_on:.2f} deg vs off {err_off:.2f} deg"
-    assert err_on < 1.5
+    # KISS-ICP's parallel reductions make err_on vary from run to run (1.25-1.45 deg alone, 1.53 once
+    # under the full suite's load); without deskew it is ~9.1 deg every time
+    assert err_on < 2.0
     # the deskewed points of the last scan line up with the scene seen from the true pose at stamp_ns
     r, truth = on[-1]
     p_true, _, _ = cast_scan(scene, lambda t: spin(15 * PERIOD_S), 15 * PERIOD_S)  # no motion: the truth cloud
