@@ -76,7 +76,7 @@ class GridSettings:
     solid_neighbour_min_beams: int = 4
     solid_core_min_beams: int = 64  # ... with at least this many stopped beams (a surface seen well)
     #: a column whose lowest voxel lies this far (m) or less above the tile's ground plane counts heights from it
-    local_ground_m: float = 0.2
+    local_ground_m: float = 0.3
     ground_tol_m: float | None = None  # fixed ground band (m); None: adaptive per tile, see ground_band.tile_bands()
     max_ground_tol_m: float = 0.35     # cap of the adaptive band
     ground_refit_s: float = 2.0        # dirty ground tiles are queued for a refit at most this often (the ground changes slowly)

@@ -49,7 +49,7 @@ class Options(ServiceOptions):
     robot_height_m: float | None = option(None, "m", "voxels wholly above this height over the ground do not count "
                                           "(none: robot_profile.height_m)", gt=0)
     ground_tol_m: float | None = option(None, "m", "fixed ground band (none: adaptive per tile)", ge=0)
-    local_ground_m: float = option(0.2, "m", "a column whose lowest voxel lies up to this far above its tile's ground "
+    local_ground_m: float = option(0.3, "m", "a column whose lowest voxel lies up to this far above its tile's ground "
                                    "plane counts heights from that voxel (0: from the plane)", ge=0)
     min_hits: int = option(1, "hits", "voxels hit fewer times are ignored", ge=1)
     tile_m: float = option(5.0, "m", "edge of the ground-plane tiles", gt=0)
