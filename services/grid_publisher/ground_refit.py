@@ -70,10 +70,6 @@ class GroundRefit:
         ux = (u + TILE_KEY // 2) // TILE_KEY
         self.dirty = (self.dirty or set()) | set(zip(ux.tolist(), (u - ux * TILE_KEY).tolist(), strict=True))
 
-    def _all_slots(self) -> np.ndarray:
-        """Every voxel's slot in key order (O(map): for a refit of every tile)."""
-        return self.store.key_order()
-
     def _ground_points(self, slots: np.ndarray) -> np.ndarray:
         """(M, 3) ijk of the ground voxel of every column among the voxels ``slots`` (key order)."""
         ijk = self.store.col("ijk_")[slots]
@@ -87,7 +83,7 @@ class GroundRefit:
         others, and that build's wait was the pipeline's latency tail; docs/benchmarks.md §9.)"""
         vs = self.store.voxel_size_m
         if self.all_dirty:
-            low = self._ground_points(self._all_slots())
+            low = self._ground_points(self.store.key_order())  # every voxel (O(map): a refit of every tile)
             self.ground.refit((low + 0.5) * vs, None)
             self.all_dirty = False
             self.dirty, self.queue, self.queued_at = set(), set(), {}
