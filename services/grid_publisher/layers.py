@@ -19,7 +19,7 @@ LAYERS = ("density_kg_m2", "known", "classified", "ground_z", "slope_deg", "step
 GROUND_LAYERS = ("ground_z", "slope_deg", "step_m")
 #: per-cell state the builder keeps beside the layers and never publishes: the density from the
 #: column alone (before its neighbours' LiDAR cue, kg/m²) and the beams aimed at its voxels above the
-#: ground band that went through / stopped in them (the cue's input, pooled over 3 × 3 cells)
+#: ground band that went through / stopped in them (the cue's input, its own and its 8 neighbours')
 HIDDEN_LAYERS = ("density_own", "beams_through", "beams_stopped")
 
 

@@ -39,10 +39,9 @@ class Options(ServiceOptions):
                                            "spectrum can be fooled, an opaque surface is not porous; 0: the "
                                            "spectral evidence decides)", ge=0)
     solid_neighbour_min_beams: int = option(4, "beams", "a column that stopped at least this many beams itself, at "
-                                            "most solid_max_permeability through, is a solid too when its 3 × 3 "
-                                            "neighbourhood's columns together pass the cue (the rim columns of a "
-                                            "person, a post or a tarpaulin, which few beams reach; 0: each column "
-                                            "alone)", ge=0)
+                                            "most solid_max_permeability through, is a solid too when one of its 8 "
+                                            "neighbours passes the cue alone (the rim columns of a person, a post or "
+                                            "a tarpaulin, which few beams reach; 0: each column alone)", ge=0)
     solid_core_min_beams: int = option(64, "beams", "... when that neighbour, passing the cue alone, stopped at least "
                                        "this many beams (a surface seen well; fewer made rims round the bushes that "
                                        "stop the beams like solids)", ge=0)

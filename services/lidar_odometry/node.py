@@ -67,7 +67,8 @@ class LidarOdometryService(Service):
         if o.source == "external":  # its own subscriber (setup), every sample kept: poses are interpolated
             self.external = PoseBuffer()
             self._external_schema = ExternalOdometry if o.external_input == "ext_odometry" else Pose
-        self._subs: list = []  # the IMU frame's rotation in base_link (from calib/extrinsics when it names it)
+        self._subs: list = []  # the transport-thread subscribers of _side_input
+        # the IMU frame's rotation in base_link (from calib/extrinsics when it names it)
         self.imu_frame, self.R_base_imu = "", np.eye(3)
         self.extrinsics_from = "robot_profile"
         self._extr: Extrinsics | None = None
