@@ -106,6 +106,8 @@ class WorldLayers:
 
     def crop(self, R0: int, C0: int, n: int, names: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
         """The n × n cells from world cell (R0, C0): every published layer (:data:`LAYERS`), or ``names`` only."""
-        dst = empty_layers(n, n, self.unknown) | hidden_layers(n, n, self.unknown)
-        return self._copy_into({k: dst[k] for k in (names or LAYERS)}, R0, C0)
-
+        want = names or LAYERS
+        dst = empty_layers(n, n, self.unknown)
+        if any(k in HIDDEN_LAYERS for k in want):  # a build crops the published ones only
+            dst |= hidden_layers(n, n, self.unknown)
+        return self._copy_into({k: dst[k] for k in want}, R0, C0)
